@@ -1,0 +1,177 @@
+"""Command-line plumbing shared by every service.
+
+    parser = argparse.ArgumentParser(prog="python -m services.controller")
+    add_bus_args(parser)      # --zenoh-mode, --connect, --listen, --zenoh-config
+    add_rerun_args(parser)    # --rerun off|spawn|save:PATH|connect[:URL]
+    args = parser.parse_args(argv)
+    sys.exit(guarded(lambda: main(load_config(args))))   # or: run_main(main, cfg)
+
+``UserError`` is the base of every error caused by the user's input (config files, flags); the
+config module subclasses it. ``guarded``/``run_main`` print it as ``error: <message>`` on stderr and
+exit 2 without a traceback; Ctrl-C exits 130 quietly (services do their cleanup in ``finally``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal, NoReturn, TypeVar
+
+from common.bus import DEFAULT_ENDPOINT, ZENOH_MODES, Bus, BusConfigError, open_bus
+
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+T = TypeVar("T")
+
+
+class UserError(Exception):
+    """An error in what the user supplied (file, flag, key path); its message says what and where."""
+
+
+def _endpoint(value: str) -> str:
+    proto, sep, addr = value.partition("/")
+    if not sep or not proto or not addr or not proto.replace("-", "").isalnum():
+        raise argparse.ArgumentTypeError(
+            f"invalid endpoint {value!r}; expected PROTOCOL/ADDRESS such as {DEFAULT_ENDPOINT}"
+        )
+    return value
+
+
+def _existing_file(value: str) -> str:
+    if not os.path.isfile(value):
+        raise argparse.ArgumentTypeError(f"zenoh config file {value!r} does not exist or is not a file")
+    return value
+
+
+def add_bus_args(parser: argparse.ArgumentParser) -> None:
+    """Add the Zenoh flags every service shares (an argument group "message bus")."""
+    g = parser.add_argument_group(
+        "message bus (Zenoh)",
+        "With no flags, processes on one machine find each other over loopback through "
+        f"{DEFAULT_ENDPOINT} (no router, no multicast). Flags override --zenoh-config.",
+    )
+    g.add_argument(
+        "--zenoh-mode",
+        choices=ZENOH_MODES,
+        default=None,
+        help="Zenoh session mode (default: peer, or the config file's mode)",
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        type=_endpoint,
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to, e.g. {DEFAULT_ENDPOINT}; repeatable",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        type=_endpoint,
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 to accept other machines; repeatable",
+    )
+    g.add_argument(
+        "--zenoh-config",
+        default=None,
+        type=_existing_file,
+        metavar="FILE.json5",
+        help="Zenoh JSON5 config file used as the base configuration",
+    )
+
+
+def bus_from_args(args: argparse.Namespace, *, name: str = "zenoh") -> Bus:
+    """Open the Zenoh bus the flags of ``add_bus_args`` describe; a failure raises UserError."""
+    try:
+        return open_bus(
+            mode=args.zenoh_mode,
+            connect=args.connect,
+            listen=args.listen,
+            config_file=args.zenoh_config,
+            name=name,
+        )
+    except BusConfigError as e:
+        raise UserError(
+            f"{e} (--zenoh-mode={args.zenoh_mode or 'default'}, --connect={args.connect or 'default'}, "
+            f"--listen={args.listen or 'default'}, --zenoh-config={args.zenoh_config or 'none'})"
+        ) from None
+
+
+RerunMode = Literal["off", "spawn", "save", "connect"]
+
+
+@dataclass(frozen=True)
+class RerunTarget:
+    """Where Rerun output goes: ``mode`` "off" | "spawn" (a viewer) | "save" (to ``path``, .rrd) |
+    "connect" (to ``url``; ``None`` = the SDK's default local viewer)."""
+
+    mode: RerunMode
+    path: str | None = None
+    url: str | None = None
+
+    @property
+    def enabled(self) -> bool:
+        return self.mode != "off"
+
+
+def parse_rerun_target(value: str) -> RerunTarget:
+    """Parse ``off``, ``spawn``, ``save:PATH`` or ``connect`` / ``connect:URL``; else ValueError."""
+    expected = "expected off, spawn, save:PATH or connect[:URL]"
+    if value in ("off", "spawn"):
+        return RerunTarget(value)  # type: ignore[arg-type]
+    if value == "connect":
+        return RerunTarget("connect")
+    kind, sep, rest = value.partition(":")
+    if sep and kind == "save":
+        if not rest:
+            raise ValueError(f"--rerun save:PATH needs a file path, got {value!r}")
+        return RerunTarget("save", path=rest)
+    if sep and kind == "connect":
+        if not rest:
+            raise ValueError(f"--rerun connect:URL needs a URL, got {value!r}")
+        return RerunTarget("connect", url=rest)
+    raise ValueError(f"invalid --rerun value {value!r}; {expected}")
+
+
+def _rerun_arg(value: str) -> RerunTarget:
+    try:
+        return parse_rerun_target(value)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def add_rerun_args(parser: argparse.ArgumentParser) -> None:
+    """Add ``--rerun`` (a RerunTarget in ``args.rerun``; default off)."""
+    parser.add_argument(
+        "--rerun",
+        type=_rerun_arg,
+        default=RerunTarget("off"),
+        metavar="off|spawn|save:PATH|connect[:URL]",
+        help="stream visualisation to Rerun: off (default), spawn a viewer, save to an .rrd file, "
+        "or connect to a running viewer",
+    )
+
+
+def guarded(fn: Callable[[], int | None]) -> int:
+    """Run ``fn`` and return a process exit code: its return value (None -> 0); UserError ->
+    "error: <message>" on stderr and 2; KeyboardInterrupt -> 130. Other exceptions propagate
+    (a bug deserves its traceback)."""
+    try:
+        rc = fn()
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0 if rc is None else int(rc)
+
+
+def run_main(main: Callable[[T], int | None], cfg: T) -> NoReturn:
+    """``sys.exit(guarded(lambda: main(cfg)))``."""
+    sys.exit(guarded(lambda: main(cfg)))

@@ -1,0 +1,354 @@
+"""Scenario configuration: one TOML file describes a run.
+
+The file is decoded with msgspec into frozen structs, so unknown keys, wrong types and out-of-range values
+are rejected at load time with an error that names the file, the key path and what was expected.
+``--set dotted.key=value`` overrides go through the same decoder. All quantities are SI; the unit is part
+of the field name wherever it could be ambiguous.
+
+Defaults describe a 1:43-scale car (wheelbase 6 cm, body enclosed by a 5 cm-radius circle, steering limit
+about 26 degrees) on a lab track with a 0.6 m wide lane.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import msgspec
+from msgspec import Meta, Struct
+
+from common.errors import ConfigError
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
+
+Pos = Annotated[float, Meta(gt=0.0)]
+NonNeg = Annotated[float, Meta(ge=0.0)]
+Frac = Annotated[float, Meta(ge=0.0, lt=1.0)]
+
+
+class _Base(Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class TrackSegment(_Base):
+    """One piece of a track centreline: a straight of ``length_m`` or an arc of ``radius_m`` turning by
+    ``angle_deg`` (positive = left, counter-clockwise)."""
+
+    kind: Literal["straight", "arc"]
+    length_m: NonNeg = 0.0
+    radius_m: NonNeg = 0.0
+    angle_deg: float = 0.0
+
+
+class TrackConfig(_Base):
+    """Closed circuit built from segments starting at ``start_xy_m`` with heading ``start_heading_rad``.
+
+    The lane is ``lane_width_m`` wide, centred on the centreline; its two edges are the track boundaries,
+    cut into ``boundary_segment_m`` pieces for the barrier functions.
+    """
+
+    segments: list[TrackSegment]
+    lane_width_m: Annotated[float, Meta(gt=0.1, le=5.0)] = 0.6
+    start_xy_m: tuple[float, float] = (0.0, 0.0)
+    start_heading_rad: float = 0.0
+    resolution_m: Annotated[float, Meta(gt=0.001, le=0.2)] = 0.02
+    boundary_segment_m: Annotated[float, Meta(gt=0.001, le=0.5)] = 0.04
+    closure_tolerance_m: Pos = 0.01
+
+
+class ObstacleConfig(_Base):
+    """A circular obstacle, placed either in track coordinates (``s_frac`` of a lap along the centreline
+    plus ``offset_m`` to the left) or at absolute ``x_m``, ``y_m``."""
+
+    radius_m: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.035
+    s_frac: Frac | None = None
+    offset_m: float = 0.0
+    x_m: float | None = None
+    y_m: float | None = None
+
+
+class VehicleParams(_Base):
+    """Geometry and input limits of one car (controller and plant share them)."""
+
+    wheelbase_m: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.06
+    body_radius_m: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.05
+    delta_max_rad: Annotated[float, Meta(gt=0.0, lt=1.5)] = 0.45
+    v_min_mps: float = 0.0
+    v_max_mps: Annotated[float, Meta(gt=0.0, le=20.0)] = 0.8
+    omega_max_radps: Pos = 8.0
+    accel_max_mps2: Pos = 4.0
+
+
+class CarConfig(_Base):
+    """One car: id (used in bus keys), marker colour, start pose in track coordinates, reference speed."""
+
+    id: Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+    color: str = "red"
+    start_s_frac: Frac = 0.0
+    start_offset_m: float = 0.0
+    v_ref_mps: Annotated[float, Meta(ge=0.0, le=20.0)] = 0.4
+    path_offset_m: float = 0.0
+
+
+class ControllerParams(_Base):
+    """Parameters of the safety controller (thesis ch. 4 and 6).
+
+    ``mode``: ``cbf`` centre-distance barrier + path follower (eq. 4.2); ``ihocbf`` integral high-order CBF
+    (eq. 4.3); ``lookahead`` lookahead-point barrier + path follower (sec. 4.2); ``clf_cbf`` the
+    CLF-CBF-QP (sec. 4.3). Class-K function alpha(h) = alpha_p * sign(h) * |h|**alpha_q.
+    ``path_following = false`` drops the path follower and the CLF: u_nom = (v_ref, 0) (thesis fig. 4.14).
+    """
+
+    mode: Literal["cbf", "ihocbf", "lookahead", "clf_cbf"] = "clf_cbf"
+    path_following: bool = True
+    alpha_p: Annotated[float, Meta(gt=0.0, le=1000.0)] = 3.0
+    alpha_q: Annotated[float, Meta(gt=0.0, le=5.0)] = 1.0
+    ihocbf_alpha1: Pos = 2.0
+    ihocbf_alpha2: Pos = 2.0
+    ihocbf_accel_gain: Pos = 4.0
+    lookahead_m: NonNeg = 0.04
+    lookahead_inflation: bool = True
+    margin_m: NonNeg = 0.01
+    w_v: Pos = 2000.0
+    w_omega: Pos = 1.0
+    clf_eps: Pos = 2.0
+    p_slack: Pos = 10.0
+    q_x: NonNeg = 1.0
+    q_y: NonNeg = 50.0
+    q_theta: NonNeg = 1.0
+    omega_nominal: Literal["zero", "reference"] = "reference"
+    car_barrier: Literal["static", "relative_velocity"] = "relative_velocity"
+    sensing_radius_m: Pos = 0.3
+    max_boundary_rows: Annotated[int, Meta(ge=0, le=200)] = 10
+    follower: Literal["pure_pursuit", "stanley"] = "pure_pursuit"
+    follower_lookahead_m: Pos = 0.25
+    stanley_gain: Pos = 2.0
+    solver_eps: Annotated[float, Meta(gt=0.0, le=1e-2)] = 1e-9
+    solver_max_iter: Annotated[int, Meta(ge=10, le=100000)] = 4000
+    check_tolerance: Pos = 1e-6
+
+
+class SimParams(_Base):
+    """Closed-loop simulation: fixed step, plant non-idealities, termination and metrics."""
+
+    dt_s: Annotated[float, Meta(gt=0.0, le=0.02)] = 0.01
+    duration_s: Pos | None = None
+    seed: Annotated[int, Meta(ge=0)] = 0
+    speed_lag_s: NonNeg = 0.0
+    steer_lag_s: NonNeg = 0.0
+    steer_quantization_rad: NonNeg = 0.0
+    pose_noise_m: NonNeg = 0.0
+    heading_noise_rad: NonNeg = 0.0
+    trapped_window_s: Pos = 4.0
+    trapped_progress_m: NonNeg = 0.03
+    stop_when_done: bool = True
+    laps: Annotated[int, Meta(ge=1, le=100)] = 1
+
+
+class Scenario(_Base):
+    """A whole run: track, obstacles, cars, vehicle, controller and simulation parameters."""
+
+    name: str
+    track: TrackConfig
+    cars: list[CarConfig]
+    description: str = ""
+    obstacles: list[ObstacleConfig] = []
+    vehicle: VehicleParams = VehicleParams()
+    controller: ControllerParams = ControllerParams()
+    sim: SimParams = SimParams()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Loading
+
+
+def _path_from_msgspec(msg: str) -> tuple[str, str]:
+    """Split a msgspec error ``"Expected `int`, got `str` - at `$.a[0].b`"`` into (key path, message)."""
+    if " - at `$" in msg:
+        text, _, rest = msg.partition(" - at `$")
+        path = rest.rstrip("`").lstrip(".")
+        path = path.replace("[", ".").replace("]", "")
+        return path or "<root>", text
+    return "<root>", msg
+
+
+def resolve_scenario_path(name_or_path: str) -> Path:
+    """A bundled scenario name (``lab``) or a path to a TOML file."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ConfigError(f"{name_or_path}: scenario file not found")
+        return p
+    bundled = SCENARIO_DIR / f"{name_or_path}.toml"
+    if bundled.is_file():
+        return bundled
+    names = ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
+    raise ConfigError(f"unknown scenario '{name_or_path}': not a file, and not one of the bundled scenarios ({names})")
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse ``dotted.key=value``; the value is read as a TOML value (number, bool, string, array), falling
+    back to a bare string, so ``controller.mode=cbf`` and ``controller.alpha_p=5`` both work."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. controller.alpha_p=5")
+    parts = key.split(".")
+    if any(not p for p in parts):
+        raise ConfigError(f"--set {text!r}: empty part in key path '{key}'")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return parts, value
+
+
+def apply_override(data: dict[str, Any], parts: list[str], value: Any, origin: str) -> None:
+    """Set ``data[parts[0]][parts[1]]... = value`` in place; list items are addressed by index."""
+    node: Any = data
+    for i, part in enumerate(parts):
+        last = i == len(parts) - 1
+        where = ".".join(parts[: i + 1])
+        if isinstance(node, list):
+            if not part.isdigit() or int(part) >= len(node):
+                raise ConfigError(f"{origin}: key path '{where}': expected a list index below {len(node)}")
+            idx = int(part)
+            if last:
+                node[idx] = value
+            else:
+                node = node[idx]
+        elif isinstance(node, dict):
+            if last:
+                node[part] = value
+            else:
+                node = node.setdefault(part, {})
+        else:
+            raise ConfigError(f"{origin}: key path '{where}': '{'.'.join(parts[:i])}' is not a table")
+
+
+def _struct_at(path: str) -> type | None:
+    """The Struct type found by following ``path`` (``controller`` or ``cars.0``) from Scenario."""
+    import typing
+
+    tp: Any = Scenario
+    for part in path.split(".") if path and path != "<root>" else []:
+        if part.isdigit():
+            continue
+        hints = typing.get_type_hints(tp) if isinstance(tp, type) and issubclass(tp, Struct) else {}
+        if part not in hints:
+            return None
+        tp = hints[part]
+        while typing.get_origin(tp) in (list, typing.Union) or str(typing.get_origin(tp)) == "<class 'types.UnionType'>":
+            args = [a for a in typing.get_args(tp) if a is not type(None)]
+            tp = args[0]
+    return tp if isinstance(tp, type) and issubclass(tp, Struct) else None
+
+
+def scenario_from_dict(data: dict[str, Any], origin: str) -> Scenario:
+    """Validate a plain dict into a :class:`Scenario`; errors name ``origin`` and the key path."""
+    try:
+        scenario = msgspec.convert(data, Scenario, strict=False)
+    except msgspec.ValidationError as exc:
+        path, msg = _path_from_msgspec(str(exc))
+        if msg.startswith("Object contains unknown field `"):
+            name = msg.split("`")[1]
+            tp = _struct_at(path)
+            known = f" (expected one of: {', '.join(tp.__struct_fields__)})" if tp is not None else ""
+            key = name if path == "<root>" else f"{path}.{name}"
+            raise ConfigError(f"{origin}: key '{key}': unknown key{known}") from None
+        raise ConfigError(f"{origin}: key '{path}': {msg}") from None
+    _check_consistency(scenario, origin)
+    return scenario
+
+
+def load_scenario(name_or_path: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """Load a bundled scenario or TOML file and apply ``--set`` overrides."""
+    path = resolve_scenario_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read: {exc}") from None
+    data.setdefault("name", path.stem)
+    origin = str(path)
+    for text in overrides:
+        parts, value = parse_override(text)
+        apply_override(data, parts, value, f"{origin} (--set {text})")
+    if overrides:
+        origin = f"{path} with --set {' '.join(overrides)}"
+    return scenario_from_dict(data, origin)
+
+
+def _check_consistency(s: Scenario, origin: str) -> None:
+    """Cross-field checks that a per-field constraint cannot express."""
+    v = s.vehicle
+    if v.v_min_mps > v.v_max_mps:
+        raise ConfigError(f"{origin}: key 'vehicle.v_min_mps': expected <= vehicle.v_max_mps ({v.v_max_mps})")
+    if not s.cars:
+        raise ConfigError(f"{origin}: key 'cars': expected at least one car")
+    seen: set[str] = set()
+    for i, car in enumerate(s.cars):
+        if car.id in seen:
+            raise ConfigError(f"{origin}: key 'cars.{i}.id': duplicate car id '{car.id}'")
+        seen.add(car.id)
+        if car.v_ref_mps > v.v_max_mps:
+            raise ConfigError(
+                f"{origin}: key 'cars.{i}.v_ref_mps': expected <= vehicle.v_max_mps ({v.v_max_mps}), "
+                f"got {car.v_ref_mps}"
+            )
+        half = s.track.lane_width_m / 2
+        if abs(car.start_offset_m) > half - v.body_radius_m:
+            raise ConfigError(
+                f"{origin}: key 'cars.{i}.start_offset_m': expected |offset| <= "
+                f"{half - v.body_radius_m:.3f} m so the car starts inside the lane"
+            )
+    for i, ob in enumerate(s.obstacles):
+        by_track = ob.s_frac is not None
+        absolute = ob.x_m is not None or ob.y_m is not None
+        if by_track == absolute or (absolute and (ob.x_m is None or ob.y_m is None)):
+            raise ConfigError(
+                f"{origin}: key 'obstacles.{i}': expected either s_frac (+ offset_m) or both x_m and y_m"
+            )
+    for i, seg in enumerate(s.track.segments):
+        if seg.kind == "straight" and seg.length_m <= 0:
+            raise ConfigError(f"{origin}: key 'track.segments.{i}.length_m': expected > 0 for a straight")
+        if seg.kind == "arc" and (seg.radius_m <= 0 or seg.angle_deg == 0):
+            raise ConfigError(
+                f"{origin}: key 'track.segments.{i}': expected radius_m > 0 and angle_deg != 0 for an arc"
+            )
+        if seg.kind == "arc" and seg.radius_m <= s.track.lane_width_m / 2:
+            raise ConfigError(
+                f"{origin}: key 'track.segments.{i}.radius_m': expected > lane_width_m/2 "
+                f"({s.track.lane_width_m / 2:.3f} m) so the inner boundary does not fold"
+            )
+    total_turn = sum(seg.angle_deg for seg in s.track.segments if seg.kind == "arc")
+    if not math.isclose(abs(total_turn), 360.0, abs_tol=1e-6):
+        raise ConfigError(f"{origin}: key 'track.segments': arcs must turn by +-360 degrees in all, got {total_turn}")
+
+
+def replace(scenario: Scenario, **sections: Any) -> Scenario:
+    """Return a copy with some sections replaced, e.g. ``replace(s, controller={'alpha_p': 5.0})``;
+    dict values update the existing section field by field, and the result is validated."""
+    data = msgspec.to_builtins(scenario)
+    for key, value in sections.items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            data[key].update(value)
+        else:
+            data[key] = msgspec.to_builtins(value)
+    return scenario_from_dict(data, f"scenario '{scenario.name}'")
+
+
+def to_json(scenario: Scenario) -> bytes:
+    """Encode a scenario (for the bus and for summaries)."""
+    return msgspec.json.encode(scenario)
+
+
+def from_json(payload: bytes) -> Scenario:
+    """Decode a scenario encoded by :func:`to_json`, validating it."""
+    try:
+        return msgspec.json.decode(payload, type=Scenario)
+    except msgspec.DecodeError as exc:
+        raise ConfigError(f"scenario payload: {exc}") from None

@@ -1,0 +1,292 @@
+"""Wire messages: frozen, tagged msgspec Structs encoded as MessagePack.
+
+Every message carries ``schema_version`` (bumped on any incompatible change) and a ``type`` tag (the
+class name). Units are in field names: ``_m``, ``_rad``, ``_mps`` (m/s), ``_radps`` (rad/s), ``_ns``
+(wall-clock ns since the Unix epoch from ``Clock.now_ns()``, comparable across processes on one host).
+
+Sending: ``bus.publish(key, encode(msg))``. Receiving: one ``Decoder(MsgType)`` per stream;
+``decoder.decode(payload)`` returns the message or ``None`` and counts the drop by reason:
+
+    malformed       not MessagePack, or not a tagged map
+    wrong_type      a tagged map, but another message type
+    schema_version  right type, other schema version
+    invalid         right type and version, but a field is missing, mistyped or violates a
+                    constraint (NaN/inf where a finite float is required, negative seq, bad car id)
+
+Constraints (``msgspec.Meta``) are checked only when decoding, not by the constructors; use
+``validate(msg)`` where a producer wants to catch a bad value before publishing.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from enum import StrEnum
+from typing import Annotated, ClassVar, Generic, Literal, TypeVar
+
+import msgspec
+
+from common.keys import CAR_ID_PATTERN
+
+# A float that must be finite: NaN fails every comparison and +-inf fails the bound, so the Meta
+# bounds reject all three. 1e12 is far beyond any physical value here (m, rad, m/s, rad/s).
+FINITE_BOUND = 1e12
+Finite = Annotated[float, msgspec.Meta(ge=-FINITE_BOUND, le=FINITE_BOUND)]
+#: Non-negative integer (sequence numbers, counters).
+Count = Annotated[int, msgspec.Meta(ge=0)]
+#: Wall-clock stamp [ns since epoch]; 0 means "not taken".
+StampNs = Annotated[int, msgspec.Meta(ge=0)]
+CarId = Annotated[str, msgspec.Meta(pattern=CAR_ID_PATTERN)]
+#: Short machine-readable status word, e.g. "solved", "infeasible_stop", "stale_stop".
+StatusWord = Annotated[str, msgspec.Meta(pattern=r"^[a-z][a-z0-9_]{0,31}$")]
+
+
+class _Message(msgspec.Struct, frozen=True, tag=True, kw_only=True):
+    """Base of all wire messages (tag field ``type`` = class name)."""
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+
+class CarState(_Message, frozen=True, tag=True, kw_only=True):
+    """Planar pose and velocity of one car at one instant (world frame).
+
+    ``t_acquired_ns``: when the sensor/sim sampled the state; ``t_processed_ns``: when the estimate
+    was ready to publish. ``source``: "sim" or "camera".
+    """
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+    car_id: CarId
+    seq: Count
+    x_m: Finite
+    y_m: Finite
+    theta_rad: Finite
+    v_mps: Finite
+    omega_radps: Finite
+    t_acquired_ns: StampNs
+    t_processed_ns: StampNs
+    source: Literal["sim", "camera"]
+    schema_version: int = SCHEMA_VERSION
+
+
+class CarCommand(_Message, frozen=True, tag=True, kw_only=True):
+    """Controller output for one car, answering CarState ``state_seq``.
+
+    ``v_mps``/``omega_radps``: commanded speed and yaw rate; ``delta_rad``: steering angle.
+    ``stop``: the actuator must brake to standstill (safe behaviour), whatever the other fields say.
+    ``status``: why, e.g. "solved", "infeasible_stop", "stale_stop".
+    Stamps: the state's acquisition/processing (copied from CarState), then controller receipt,
+    QP solve start/end and publication.
+    """
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+    car_id: CarId
+    seq: Count
+    state_seq: Count
+    v_mps: Finite
+    omega_radps: Finite
+    delta_rad: Finite
+    stop: bool
+    status: StatusWord
+    t_state_acquired_ns: StampNs
+    t_state_processed_ns: StampNs
+    t_received_ns: StampNs
+    t_solve_start_ns: StampNs
+    t_solve_end_ns: StampNs
+    t_published_ns: StampNs
+    schema_version: int = SCHEMA_VERSION
+
+
+class TimingRecord(_Message, frozen=True, tag=True, kw_only=True):
+    """All stamps of one control loop, from state acquisition to actuator (one CarCommand).
+
+    The actuator side (sim or BLE bridge) adds ``t_cmd_received_ns`` (command arrived),
+    ``t_cmd_applied_ns`` (applied to the model/car) and, for BLE, ``t_ble_write_ns``.
+    """
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+    car_id: CarId
+    cmd_seq: Count
+    state_seq: Count
+    t_state_acquired_ns: StampNs
+    t_state_processed_ns: StampNs
+    t_received_ns: StampNs
+    t_solve_start_ns: StampNs
+    t_solve_end_ns: StampNs
+    t_published_ns: StampNs
+    t_cmd_received_ns: StampNs
+    t_cmd_applied_ns: StampNs
+    t_ble_write_ns: StampNs | None = None
+    schema_version: int = SCHEMA_VERSION
+
+    @classmethod
+    def from_command(
+        cls,
+        cmd: CarCommand,
+        *,
+        t_cmd_received_ns: int,
+        t_cmd_applied_ns: int,
+        t_ble_write_ns: int | None = None,
+    ) -> TimingRecord:
+        """Timing of ``cmd`` completed by the actuator-side stamps."""
+        return cls(
+            car_id=cmd.car_id,
+            cmd_seq=cmd.seq,
+            state_seq=cmd.state_seq,
+            t_state_acquired_ns=cmd.t_state_acquired_ns,
+            t_state_processed_ns=cmd.t_state_processed_ns,
+            t_received_ns=cmd.t_received_ns,
+            t_solve_start_ns=cmd.t_solve_start_ns,
+            t_solve_end_ns=cmd.t_solve_end_ns,
+            t_published_ns=cmd.t_published_ns,
+            t_cmd_received_ns=t_cmd_received_ns,
+            t_cmd_applied_ns=t_cmd_applied_ns,
+            t_ble_write_ns=t_ble_write_ns,
+        )
+
+
+class ScenarioAnnouncement(_Message, frozen=True, tag=True, kw_only=True):
+    """The running scenario: ``scenario_json`` = ``msgspec.json.encode(scenario)`` (config module)."""
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+    scenario_json: bytes
+    t_published_ns: StampNs
+    schema_version: int = SCHEMA_VERSION
+
+
+class ControllerStatus(_Message, frozen=True, tag=True, kw_only=True):
+    """Health and counters of one car's controller (cumulative since it started)."""
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+    car_id: CarId
+    alive: bool
+    steps: Count
+    infeasible: Count
+    stale_stops: Count
+    dropped_messages: Count
+    t_published_ns: StampNs
+    schema_version: int = SCHEMA_VERSION
+
+
+Message = CarState | CarCommand | TimingRecord | ScenarioAnnouncement | ControllerStatus
+MESSAGE_TYPES: tuple[type[_Message], ...] = (
+    CarState,
+    CarCommand,
+    TimingRecord,
+    ScenarioAnnouncement,
+    ControllerStatus,
+)
+_TAGS = frozenset(t.__struct_config__.tag for t in MESSAGE_TYPES)
+
+M = TypeVar("M", bound=_Message)
+
+
+def encode(msg: _Message) -> bytes:
+    """MessagePack bytes of ``msg`` (no validation; see ``validate``)."""
+    return msgspec.msgpack.encode(msg)
+
+
+def validate(msg: M) -> M:
+    """Return ``msg`` if it satisfies its field constraints, else raise ``msgspec.ValidationError``
+    naming the field (e.g. "Expected `float` >= -1e12 - at `$.x_m`" for NaN)."""
+    return msgspec.msgpack.decode(msgspec.msgpack.encode(msg), type=type(msg))
+
+
+class DropReason(StrEnum):
+    """Why a Decoder dropped a payload (see module docstring)."""
+
+    MALFORMED = "malformed"
+    WRONG_TYPE = "wrong_type"
+    SCHEMA_VERSION = "schema_version"
+    INVALID = "invalid"
+
+
+class Decoder(Generic[M]):
+    """Decode payloads of one message type; never raises on bad input.
+
+    ``decode(payload)`` returns the message or ``None``; each ``None`` increments
+    ``dropped[reason]``. The first drop of each reason is logged at WARNING with details (later ones
+    at DEBUG, so a flood of garbage cannot flood the log); ``last_error`` keeps the latest detail.
+    Thread-safe (Zenoh callbacks may run on their own thread).
+
+    Args:
+        msg_type: the expected message class, e.g. ``CarState``.
+        name: label for log lines (e.g. the key expression); default the type name.
+        logger: where drops are logged; default ``logging.getLogger("common.messages")``.
+    """
+
+    def __init__(self, msg_type: type[M], *, name: str | None = None, logger: logging.Logger | None = None):
+        if msg_type not in MESSAGE_TYPES:
+            raise TypeError(f"Decoder needs one of {[t.__name__ for t in MESSAGE_TYPES]}, got {msg_type!r}")
+        self.msg_type = msg_type
+        self.name = name or msg_type.__name__
+        self._tag = msg_type.__struct_config__.tag
+        self._version = msg_type.SCHEMA_VERSION
+        self._decoder = msgspec.msgpack.Decoder(msg_type)
+        self._log = logger or logging.getLogger("common.messages")
+        self._lock = threading.Lock()
+        self._dropped: dict[DropReason, int] = {r: 0 for r in DropReason}
+        self.decoded = 0
+        self.last_error: str | None = None
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        """Copy of the drop counters by reason, e.g. ``{"malformed": 2, "wrong_type": 0, ...}``."""
+        with self._lock:
+            return {str(r): n for r, n in self._dropped.items()}
+
+    @property
+    def dropped_total(self) -> int:
+        """Total payloads dropped so far."""
+        with self._lock:
+            return sum(self._dropped.values())
+
+    def decode(self, payload: bytes) -> M | None:
+        """The decoded message, or ``None`` (counted) if ``payload`` is not a valid ``msg_type``."""
+        try:
+            msg = self._decoder.decode(payload)
+        except msgspec.DecodeError as e:  # ValidationError is a subclass: classify below
+            reason, detail = self._classify(payload, e)
+            return self._drop(reason, detail)
+        if msg.schema_version != self._version:
+            return self._drop(
+                DropReason.SCHEMA_VERSION,
+                f"schema_version {msg.schema_version}, expected {self._version}",
+            )
+        with self._lock:
+            self.decoded += 1
+        return msg
+
+    def _classify(self, payload: bytes, err: msgspec.DecodeError) -> tuple[DropReason, str]:
+        """Slow path, only for bad payloads: find the most specific reason."""
+        if not isinstance(err, msgspec.ValidationError):
+            return DropReason.MALFORMED, str(err)
+        try:
+            raw = msgspec.msgpack.decode(payload)
+        except msgspec.DecodeError as e:  # pragma: no cover - typed decode already parsed it
+            return DropReason.MALFORMED, str(e)
+        if not isinstance(raw, dict) or "type" not in raw:
+            return DropReason.MALFORMED, f"not a tagged message map ({err})"
+        tag = raw["type"]
+        if tag != self._tag:
+            known = "known" if tag in _TAGS else "unknown"
+            return DropReason.WRONG_TYPE, f"got {known} type {tag!r}, expected {self._tag!r}"
+        version = raw.get("schema_version", self._version)
+        if version != self._version:
+            return DropReason.SCHEMA_VERSION, f"schema_version {version!r}, expected {self._version}"
+        return DropReason.INVALID, str(err)
+
+    def _drop(self, reason: DropReason, detail: str) -> None:
+        with self._lock:
+            self._dropped[reason] += 1
+            first = self._dropped[reason] == 1
+            self.last_error = f"{reason}: {detail}"
+        level = logging.WARNING if first else logging.DEBUG
+        self._log.log(
+            level,
+            "%s: dropped a payload (%s: %s)%s",
+            self.name,
+            reason,
+            detail,
+            "; further drops of this kind are logged at DEBUG and counted" if first else "",
+        )
+        return None

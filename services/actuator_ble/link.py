@@ -1,0 +1,485 @@
+"""BLE command link to one car: newest-command-wins forwarding, stale stop, reconnect with backoff.
+
+CarLink owns one bleak connection to one car's Nordic-UART-style service. Commands enter through
+a one-slot mailbox (submit() overwrites whatever was not yet sent, so a slow link never builds a
+queue of outdated commands); a single writer task encodes the newest one (common.protocol) and
+writes it without response to the RX characteristic. Safety behaviour, all tested in
+tests/test_actuator_ble_link.py over a fake bleak backend that runs the firmware's C core:
+
+* newest command older than stale_after_s -> a stop frame (before the firmware's 200 ms
+  watchdog would trip); while stopped/idle, the stop is repeated every stop_repeat_s;
+* link lost -> reconnect with bounded exponential backoff; on reconnect a command that went
+  stale meanwhile is replaced by a stop;
+* close() -> a final stop frame, then disconnect.
+
+Every write is reported as a WriteRecord with timestamps from the injected clock (seconds):
+when the command was received, when the write started and when bleak returned. The clock must
+advance at the real-time rate (time.monotonic or an offset of it): staleness deadlines are
+computed with it and then waited for on the event loop. submit() must be called on the event
+loop's thread (from other threads use loop.call_soon_threadsafe).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import logging
+import math
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+
+from bleak import BleakClient, BleakScanner
+from bleak.backends.characteristic import BleakGATTCharacteristic
+from bleak.backends.client import BaseBleakClient
+from bleak.backends.device import BLEDevice
+from bleak.backends.scanner import BaseBleakScanner
+from bleak.exc import BleakError
+
+from common.protocol import (
+    NUS_RX_CHAR_UUID,
+    NUS_TX_CHAR_UUID,
+    DriveCommand,
+    FrameError,
+    Telemetry,
+    decode_telemetry,
+    encode_command,
+    next_seq,
+)
+
+log = logging.getLogger(__name__)
+
+Clock = Callable[[], float]
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class BackoffParams:
+    """Reconnect delays: delay_k = min(max_s, initial_s * factor**k) after the k-th failure."""
+
+    initial_s: float = 0.1
+    factor: float = 2.0
+    max_s: float = 2.0
+    max_attempts: int | None = None  # None: keep trying (a rebooting car comes back)
+
+    def __post_init__(self) -> None:
+        _positive("backoff.initial_s", self.initial_s)
+        _positive("backoff.max_s", self.max_s)
+        if not (math.isfinite(self.factor) and self.factor >= 1.0):
+            raise ValueError(f"backoff.factor must be >= 1, got {self.factor!r}")
+        if self.max_s < self.initial_s:
+            raise ValueError(f"backoff.max_s={self.max_s} must be >= backoff.initial_s={self.initial_s}")
+        if self.max_attempts is not None and self.max_attempts < 1:
+            raise ValueError(f"backoff.max_attempts must be >= 1 or None, got {self.max_attempts}")
+
+    def delay_s(self, failures: int) -> float:
+        """Delay after `failures` consecutive failures (0-based)."""
+        return min(self.max_s, self.initial_s * self.factor ** min(failures, 64))
+
+
+@dataclass(frozen=True, slots=True)
+class LinkParams:
+    """One car's link. Exactly one of address / name identifies it."""
+
+    car_id: int
+    address: str | None = None
+    name: str | None = None
+    scan_timeout_s: float = 5.0
+    connect_timeout_s: float = 5.0
+    write_timeout_s: float = 0.5
+    stale_after_s: float = 0.15  # < firmware watchdog (0.2 s): the host stops the car first
+    stop_repeat_s: float = 0.1
+    close_timeout_s: float = 1.0
+    backoff: BackoffParams = field(default_factory=BackoffParams)
+
+    def __post_init__(self) -> None:
+        if (self.address is None) == (self.name is None):
+            raise ValueError("LinkParams: give exactly one of address or name")
+        if isinstance(self.car_id, bool) or not isinstance(self.car_id, int) or not 0 <= self.car_id <= 255:
+            raise ValueError(f"LinkParams.car_id={self.car_id!r} must be an int in [0, 255]")
+        for name in (
+            "scan_timeout_s",
+            "connect_timeout_s",
+            "write_timeout_s",
+            "stale_after_s",
+            "stop_repeat_s",
+            "close_timeout_s",
+        ):
+            _positive(name, getattr(self, name))
+
+
+@dataclass(frozen=True, slots=True)
+class BleakBackends:
+    """Backend overrides passed to bleak as backend=...; None selects the platform's own."""
+
+    scanner: type[BaseBleakScanner] | None = None
+    client: type[BaseBleakClient] | None = None
+
+
+class WriteKind(enum.Enum):
+    DRIVE = "drive"
+    STOP_REQUESTED = "stop_requested"  # the submitted command itself was a stop
+    STOP_STALE = "stop_stale"  # newest command older than stale_after_s
+    STOP_KEEPALIVE = "stop_keepalive"  # no drive command active: repeat the stop
+    STOP_SHUTDOWN = "stop_shutdown"  # close()
+
+
+@dataclass(frozen=True, slots=True)
+class WriteRecord:
+    """One BLE write; times in seconds from the link's injected clock."""
+
+    seq: int
+    kind: WriteKind
+    speed_mm_s: int
+    steer_mrad: int
+    command_received_s: float  # when the command (or the decision to stop) came in
+    write_start_s: float
+    write_done_s: float  # bleak returned (write-without-response: handed to the stack)
+    ok: bool
+    error: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class LinkStats:
+    writes_ok: int
+    writes_failed: int
+    submitted: int
+    superseded: int  # commands overwritten in the mailbox before being sent
+    stale_stops: int
+    connects: int
+    connect_failures: int
+    disconnects: int
+    telemetry_ok: int
+    telemetry_bad: int
+
+
+@dataclass(frozen=True, slots=True)
+class _Pending:
+    speed_mm_s: int
+    steer_mrad: int
+    stop: bool
+    received_s: float
+
+
+class LinkGaveUp(RuntimeError):
+    """Raised by run() when backoff.max_attempts consecutive connection attempts failed."""
+
+
+ClientFactory = Callable[[BLEDevice, Callable[[BleakClient], None]], BleakClient]
+DeviceFinder = Callable[[], Awaitable[BLEDevice | None]]
+
+
+class CarLink:
+    """Drives one car over BLE. Use as `async with CarLink(params) as link: link.submit(...)`."""
+
+    def __init__(
+        self,
+        params: LinkParams,
+        *,
+        clock: Clock = time.monotonic,
+        backends: BleakBackends | None = None,
+        client_factory: ClientFactory | None = None,
+        device_finder: DeviceFinder | None = None,
+        on_write: Callable[[WriteRecord], None] | None = None,
+        on_telemetry: Callable[[Telemetry], None] | None = None,
+    ) -> None:
+        self.params = params
+        self._clock = clock
+        self._backends = backends or BleakBackends()
+        self._client_factory = client_factory or self._default_client
+        self._device_finder = device_finder or self._default_find
+        self._on_write = on_write
+        self._on_telemetry = on_telemetry
+
+        self._slot: _Pending | None = None
+        self._wake = asyncio.Event()
+        self._closing = False
+        self._client: BleakClient | None = None
+        self._old_client: BleakClient | None = None
+        self._rx_char: BleakGATTCharacteristic | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._seq = 0
+        self._active_received_s: float | None = None  # received time of the drive command in force
+        self._last_stop_s: float | None = None
+        self.last_telemetry: Telemetry | None = None
+        self._counts = dict.fromkeys(
+            (
+                "writes_ok",
+                "writes_failed",
+                "submitted",
+                "superseded",
+                "stale_stops",
+                "connects",
+                "connect_failures",
+                "disconnects",
+                "telemetry_ok",
+                "telemetry_bad",
+            ),
+            0,
+        )
+
+    # --- public API ----------------------------------------------------------------------------
+    def submit(
+        self, speed_mm_s: int, steer_mrad: int, *, stop: bool = False, received_s: float | None = None
+    ) -> None:
+        """Make this the command to send next (replacing any unsent one). ValueError if out of range.
+
+        received_s: when the command was received (link clock); defaults to now.
+        """
+        DriveCommand(self.params.car_id, 0, speed_mm_s, steer_mrad, stop)  # validates, names the field
+        self._counts["submitted"] += 1
+        if self._slot is not None:
+            self._counts["superseded"] += 1
+        self._slot = _Pending(
+            speed_mm_s, steer_mrad, stop, self._clock() if received_s is None else received_s
+        )
+        self._wake.set()
+
+    def request_stop(self) -> None:
+        self.submit(0, 0, stop=True)
+
+    @property
+    def connected(self) -> bool:
+        return self._client is not None and self._client.is_connected
+
+    def stats(self) -> LinkStats:
+        return LinkStats(**self._counts)
+
+    async def __aenter__(self) -> CarLink:
+        self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    def start(self) -> asyncio.Task[None]:
+        if self._task is None:
+            self._task = asyncio.get_running_loop().create_task(
+                self.run(), name=f"car-link-{self.params.car_id}"
+            )
+        return self._task
+
+    async def wait_connected(self, timeout_s: float) -> None:
+        async with asyncio.timeout(timeout_s):
+            while not self.connected:
+                await asyncio.sleep(0.002)
+
+    async def close(self) -> None:
+        """Stop the writer, send a final stop frame if connected, disconnect. Bounded in time."""
+        self._closing = True
+        self._wake.set()
+        task, self._task = self._task, None
+        if task is not None:
+            if not self.connected:
+                task.cancel()  # scanning/backing off: nothing on the air to finish
+            try:
+                async with asyncio.timeout(self.params.close_timeout_s):
+                    await asyncio.gather(task, return_exceptions=True)
+            except TimeoutError:
+                task.cancel()
+                await asyncio.gather(task, return_exceptions=True)
+        client = self._client
+        if client is not None and client.is_connected:
+            now = self._clock()
+            await self._write(WriteKind.STOP_SHUTDOWN, 0, 0, True, now)
+            try:
+                async with asyncio.timeout(self.params.close_timeout_s):
+                    await client.disconnect()
+            except (TimeoutError, BleakError, OSError) as e:
+                log.warning("car %d: disconnect failed: %s", self.params.car_id, e)
+        self._client = None
+
+    # --- writer task ---------------------------------------------------------------------------
+    async def run(self) -> None:
+        """Connect, then forward commands until close(). Raises LinkGaveUp if max_attempts is hit."""
+        while not self._closing:
+            if not self.connected:
+                self._drop_client()
+                await self._dispose_old_client()
+                await self._connect_with_backoff()
+                continue
+            await self._step()
+            if self._closing or not self.connected:
+                continue
+            await self._wait(self._next_deadline_s() - self._clock())
+
+    async def _step(self) -> None:
+        """Send whatever the mailbox and the stale rule call for right now (at most one write)."""
+        p = self.params
+        self._wake.clear()
+        pending, self._slot = self._slot, None
+        now = self._clock()
+        if pending is not None:
+            if pending.stop:
+                await self._send_stop(WriteKind.STOP_REQUESTED, pending.received_s)
+            elif now - pending.received_s >= p.stale_after_s:
+                self._counts["stale_stops"] += 1
+                await self._send_stop(WriteKind.STOP_STALE, pending.received_s)
+            else:
+                ok = await self._write(
+                    WriteKind.DRIVE, pending.speed_mm_s, pending.steer_mrad, False, pending.received_s
+                )
+                if ok:
+                    self._active_received_s = pending.received_s
+                elif self._slot is None:
+                    self._slot = pending  # retry after reconnect if still fresh by then
+        elif self._active_received_s is not None:
+            if now - self._active_received_s >= p.stale_after_s:
+                self._counts["stale_stops"] += 1
+                await self._send_stop(WriteKind.STOP_STALE, self._active_received_s + p.stale_after_s)
+        elif self._last_stop_s is None or now - self._last_stop_s >= p.stop_repeat_s:
+            await self._send_stop(WriteKind.STOP_KEEPALIVE, now)
+
+    async def _send_stop(self, kind: WriteKind, received_s: float) -> None:
+        self._active_received_s = None
+        if await self._write(kind, 0, 0, True, received_s):
+            self._last_stop_s = self._clock()
+
+    def _next_deadline_s(self) -> float:
+        if self._slot is not None:
+            return self._clock()
+        if self._active_received_s is not None:
+            return self._active_received_s + self.params.stale_after_s
+        last = self._last_stop_s if self._last_stop_s is not None else self._clock()
+        return last + self.params.stop_repeat_s
+
+    async def _wait(self, timeout_s: float) -> None:
+        if timeout_s <= 0 or self._wake.is_set():
+            return
+        try:
+            async with asyncio.timeout(timeout_s):
+                await self._wake.wait()
+        except TimeoutError:
+            pass
+
+    async def _write(
+        self, kind: WriteKind, speed_mm_s: int, steer_mrad: int, stop: bool, received_s: float
+    ) -> bool:
+        client, char = self._client, self._rx_char
+        seq = self._seq
+        self._seq = next_seq(seq)
+        frame = encode_command(DriveCommand(self.params.car_id, seq, speed_mm_s, steer_mrad, stop))
+        start = self._clock()
+        error = ""
+        try:
+            if client is None or char is None:
+                raise BleakError("not connected")
+            async with asyncio.timeout(self.params.write_timeout_s):
+                await client.write_gatt_char(char, frame, response=False)
+        except (BleakError, TimeoutError, OSError) as e:
+            error = f"{type(e).__name__}: {e}"
+            log.warning("car %d: write seq %d failed: %s", self.params.car_id, seq, error)
+        done = self._clock()
+        ok = not error
+        self._counts["writes_ok" if ok else "writes_failed"] += 1
+        if not ok:
+            self._drop_client()
+        if self._on_write is not None:
+            self._on_write(WriteRecord(seq, kind, speed_mm_s, steer_mrad, received_s, start, done, ok, error))
+        return ok
+
+    # --- connection management -----------------------------------------------------------------
+    async def _connect_with_backoff(self) -> None:
+        failures = 0
+        while not self._closing:
+            try:
+                await self._connect_once()
+                return
+            except (BleakError, TimeoutError, OSError) as e:
+                self._counts["connect_failures"] += 1
+                delay = self.params.backoff.delay_s(failures)
+                failures += 1
+                log.info(
+                    "car %d: connect failed (%s); retry %d in %.3f s", self.params.car_id, e, failures, delay
+                )
+                max_attempts = self.params.backoff.max_attempts
+                if max_attempts is not None and failures >= max_attempts:
+                    raise LinkGaveUp(
+                        f"car {self.params.car_id}: {failures} connection attempts failed"
+                    ) from e
+                await self._sleep_unless_closing(delay)
+
+    async def _connect_once(self) -> None:
+        p = self.params
+        device = await self._device_finder()
+        if device is None:
+            raise BleakError(f"car {p.car_id}: {p.address or p.name!r} not found within {p.scan_timeout_s} s")
+        client = self._client_factory(device, self._on_disconnected)
+        async with asyncio.timeout(p.connect_timeout_s):
+            await client.connect()
+        rx = client.services.get_characteristic(NUS_RX_CHAR_UUID)
+        if rx is None:
+            await client.disconnect()
+            raise BleakError(f"car {p.car_id}: no NUS RX characteristic {NUS_RX_CHAR_UUID}")
+        tx = client.services.get_characteristic(NUS_TX_CHAR_UUID)
+        if tx is not None:
+            await client.start_notify(tx, self._on_notify)
+        self._client, self._rx_char = client, rx
+        self._counts["connects"] += 1
+        # Fresh connection = fresh firmware sequence window; force an immediate stop/command.
+        self._last_stop_s = None
+        self._active_received_s = None
+        self._wake.set()
+
+    def _drop_client(self) -> None:
+        if self._client is not None:
+            self._old_client = self._client
+        self._client = None
+        self._rx_char = None
+        self._active_received_s = None
+
+    async def _sleep_unless_closing(self, delay_s: float) -> None:
+        """Backoff sleep (loop time); submit() does not cut it short, close() does."""
+        loop = asyncio.get_running_loop()
+        end = loop.time() + delay_s
+        while not self._closing and (remaining := end - loop.time()) > 0:
+            self._wake.clear()  # the mailbox is read from _slot, not from the event
+            await self._wait(remaining)
+
+    async def _dispose_old_client(self) -> None:
+        """Disconnect a client we gave up on (e.g. after a failed write) before reconnecting."""
+        old, self._old_client = self._old_client, None
+        if old is not None and old.is_connected:
+            try:
+                async with asyncio.timeout(self.params.close_timeout_s):
+                    await old.disconnect()
+            except (TimeoutError, BleakError, OSError) as e:
+                log.warning("car %d: disconnecting the old client failed: %s", self.params.car_id, e)
+
+    def _on_disconnected(self, client: BleakClient) -> None:
+        if client is self._client:
+            self._counts["disconnects"] += 1
+            log.warning("car %d: link lost", self.params.car_id)
+            self._drop_client()
+            self._wake.set()
+
+    def _on_notify(self, _char: BleakGATTCharacteristic, data: bytearray) -> None:
+        t = decode_telemetry(data)
+        if isinstance(t, FrameError) or t.car_id != self.params.car_id:
+            self._counts["telemetry_bad"] += 1
+            return
+        self._counts["telemetry_ok"] += 1
+        self.last_telemetry = t
+        if self._on_telemetry is not None:
+            self._on_telemetry(t)
+
+    # --- bleak defaults --------------------------------------------------------------------------
+    async def _default_find(self) -> BLEDevice | None:
+        p = self.params
+        kwargs = {} if self._backends.scanner is None else {"backend": self._backends.scanner}
+        if p.address is not None:
+            return await BleakScanner.find_device_by_address(p.address, timeout=p.scan_timeout_s, **kwargs)
+        assert p.name is not None
+        return await BleakScanner.find_device_by_name(p.name, timeout=p.scan_timeout_s, **kwargs)
+
+    def _default_client(self, device: BLEDevice, on_disconnect: Callable[[BleakClient], None]) -> BleakClient:
+        return BleakClient(
+            device,
+            disconnected_callback=on_disconnect,
+            timeout=self.params.connect_timeout_s,
+            backend=self._backends.client,
+        )

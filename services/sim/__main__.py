@@ -1,0 +1,134 @@
+"""``python -m services.sim``: run a scenario.
+
+``--inprocess`` runs the deterministic closed-loop simulator in this process (no bus) and writes the
+summary, trace and plot asked for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.config import Scenario, load_scenario, replace
+from common.errors import UserError
+
+
+@dataclass(frozen=True)
+class InProcessConfig:
+    """Everything an in-process run needs, resolved from the command line."""
+
+    scenario: Scenario
+    duration_s: float | None = None
+    summary_path: Path | None = None
+    trace_path: Path | None = None
+    plot_path: Path | None = None
+    quiet: bool = False
+    extra: dict[str, str] = field(default_factory=dict)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m services.sim", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--inprocess", action="store_true", help="run the deterministic simulator in this process")
+    p.add_argument("--scenario", default="lab", help="bundled scenario name or path to a TOML file (default: lab)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, e.g. --set controller.alpha_p=5 (repeatable)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (noise, random obstacles)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds (default: laps done)")
+    p.add_argument("--random-obstacles", type=int, default=None, metavar="N",
+                   help="replace the obstacles by N random ones (seeded by --seed), always leaving a passage")
+    p.add_argument("--summary", type=Path, default=None, metavar="PATH", help="write the JSON summary here")
+    p.add_argument("--trace", type=Path, default=None, metavar="PATH", help="write per-car arrays (npz) here")
+    p.add_argument("--plot", type=Path, default=None, metavar="PATH", help="write a PNG figure here")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    return p
+
+
+def resolve(args: argparse.Namespace) -> InProcessConfig:
+    """Turn parsed arguments into a validated configuration (raises UserError)."""
+    overrides = list(args.overrides)
+    if args.seed is not None:
+        if args.seed < 0:
+            raise UserError(f"--seed: expected a non-negative integer, got {args.seed}")
+        overrides.append(f"sim.seed={args.seed}")
+    scenario = load_scenario(args.scenario, overrides)
+    if args.random_obstacles is not None:
+        if args.random_obstacles < 0:
+            raise UserError(f"--random-obstacles: expected N >= 0, got {args.random_obstacles}")
+        from services.sim.core import with_random_obstacles
+
+        try:
+            scenario = with_random_obstacles(scenario, args.random_obstacles, scenario.sim.seed)
+        except ValueError as exc:
+            raise UserError(f"--random-obstacles {args.random_obstacles}: {exc}") from None
+    if args.duration is not None and not (0 < args.duration <= 3600):
+        raise UserError(f"--duration: expected 0 < S <= 3600 seconds, got {args.duration}")
+    for flag, path in (("--summary", args.summary), ("--trace", args.trace), ("--plot", args.plot)):
+        if path is not None and path.parent and not path.parent.exists():
+            raise UserError(f"{flag} {path}: directory {path.parent} does not exist")
+    return InProcessConfig(scenario, args.duration, args.summary, args.trace, args.plot, args.quiet)
+
+
+def format_summary(summary: dict) -> str:
+    """A short human-readable table of the per-car results."""
+    rows = [f"scenario {summary['scenario']}: {summary['steps']} steps, {summary['sim_time_s']:.2f} s simulated, "
+            f"{'COLLISION' if summary['collided_any'] else 'no collision'}"]
+    hdr = f"{'car':<10}{'lap':>6}{'lap s':>8}{'progress':>9}{'mean v':>8}{'|cte| cm':>9}{'clear obs':>10}" \
+          f"{'clear bnd':>10}{'clear car':>10}{'score':>8}{'QP med us':>10}{'p99 us':>8}"
+    rows.append(hdr)
+    for cid, c in summary["cars"].items():
+        def cm(v: float | None) -> str:
+            return f"{100 * v:.1f}" if v is not None else "-"
+        state = "yes" if c["completed"] else ("COLL" if c["collided"] else ("trap" if c["trapped"] else "no"))
+        lap = f"{c['lap_time_s']:.2f}" if c["lap_time_s"] is not None else "-"
+        rows.append(f"{cid:<10}{state:>6}{lap:>8}{c['progress']:>9.3f}{c['mean_speed_mps']:>8.3f}"
+                    f"{100 * c['mean_abs_cte_m']:>9.2f}{cm(c['min_clearance_obstacles_m']):>10}"
+                    f"{cm(c['min_clearance_boundaries_m']):>10}{cm(c['min_clearance_cars_m']):>10}"
+                    f"{c['score']:>8.1f}{c['qp_time_median_us']:>10.0f}{c['qp_time_p99_us']:>8.0f}")
+    rows.append("(clearances in cm between bodies; score is the thesis' S)")
+    return "\n".join(rows)
+
+
+def run_inprocess(cfg: InProcessConfig) -> int:
+    """Run, write outputs, print the summary. Exit status 0, or 1 if any car collided."""
+    from services.sim.core import simulate
+
+    result = simulate(cfg.scenario, duration_s=cfg.duration_s)
+    if cfg.summary_path:
+        cfg.summary_path.write_text(json.dumps(result.summary, indent=2))
+    if cfg.trace_path:
+        arrays = {f"{car}/{k}": v for car, tr in result.traces.items() for k, v in tr.items()}
+        np.savez_compressed(cfg.trace_path, **arrays)
+    if cfg.plot_path:
+        from services.sim.plot import plot_run
+
+        plot_run(result, cfg.plot_path)
+    if not cfg.quiet:
+        print(format_summary(result.summary))
+        for flag, path in (("summary", cfg.summary_path), ("trace", cfg.trace_path), ("plot", cfg.plot_path)):
+            if path:
+                print(f"{flag}: {path}")
+    return 1 if result.summary["collided_any"] else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = resolve(args)
+        if not args.inprocess:
+            raise UserError("only --inprocess runs are available in this version; add --inprocess")
+        return run_inprocess(cfg)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""python -m services.tuner: ML tuning of the CBF controller parameters (thesis chapter 5).
+
+Example: python -m services.tuner --scenario lab --out build/tune        (needs services.sim.core.evaluate)
+         python -m services.tuner --synthetic --out build/tune-demo      (analytic evaluator: testing/demo)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from services.tuner.apply import ApplyError, apply_params
+from services.tuner.evaluator import (
+    EvalSpec,
+    Evaluator,
+    SimEvaluator,
+    SimulatorUnavailable,
+    SyntheticEvaluator,
+    check_simulator_available,
+)
+from services.tuner.runner import EvaluationError, TuneInterrupted, make_executor
+from services.tuner.search import SearchParams
+from services.tuner.space import DEFAULT_PARAM_NAMES, ParamSpace, SpaceError, builtin_space, load_space
+from services.tuner.store import StoreError
+from services.tuner.svm import KernelParams
+from services.tuner.tune import TuneConfig, tune
+
+EXIT_BAD_INPUT = 2
+EXIT_NO_FEASIBLE = 3
+EXIT_EVAL_FAILED = 4
+EXIT_INTERRUPTED = 130
+HOLDOUT_SEED_BASE = 1000
+
+
+@dataclass(frozen=True)
+class CliConfig:
+    """Everything main() needs, already validated by argument parsing."""
+
+    space: ParamSpace
+    tune: TuneConfig
+    eval_spec: EvalSpec
+    synthetic: bool
+    synthetic_delay_s: float
+    executor: str
+    workers: int | None
+    apply_to: Path | None
+
+
+def _parse_override(text: str) -> tuple[str, float | int | str | bool]:
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"--override {text!r}: expected KEY=VALUE")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # bare words are strings
+    if not isinstance(value, int | float | str | bool):
+        raise argparse.ArgumentTypeError(f"--override {text!r}: value must be a number, bool or string")
+    return key.strip(), value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m services.tuner",
+        description="Tune controller parameters: SVM feasibility model, GRBF score surrogate, LP search "
+        "with local refinement (thesis chapter 5). Results are appended to OUT/samples.jsonl as they "
+        "finish; rerun the same command to resume after Ctrl-C.",
+    )
+    p.add_argument("--scenario", default="lab", help="scenario name or path for the simulator (default: lab)")
+    p.add_argument("--out", type=Path, required=True, help="output directory (report, figures, samples)")
+    p.add_argument(
+        "--synthetic",
+        action="store_true",
+        help="testing/demo: use an analytic evaluator instead of the simulator (optimum near p=6.06, q=1.06)",
+    )
+    p.add_argument(
+        "--synthetic-delay-s", type=float, default=0.0, help="testing: sleep per synthetic evaluation"
+    )
+    p.add_argument(
+        "--space", type=Path, help="TOML file with [tuner.space.<name>] low/high/default/log tables"
+    )
+    p.add_argument(
+        "--params",
+        help="comma-separated parameters to tune, in order (default: alpha_p,alpha_q, or all in --space)",
+    )
+    p.add_argument("--sampler", choices=["lhs", "random"], default="lhs", help="initial/refinement sampling")
+    p.add_argument("--n-init", type=int, default=60, help="initial parameter sets (default 60)")
+    p.add_argument("--refine-rounds", type=int, default=2, help="local refinement rounds (default 2)")
+    p.add_argument(
+        "--n-refine", type=int, default=15, help="parameter sets per refinement round (default 15)"
+    )
+    p.add_argument(
+        "--refine-half-width", type=float, default=0.25, help="first refinement box half-width (u)"
+    )
+    p.add_argument("--train-layouts", type=int, default=3, help="K training layouts: seeds 0..K-1")
+    p.add_argument(
+        "--holdout-layouts", type=int, default=3, help=f"held-out layouts: seeds {HOLDOUT_SEED_BASE}.."
+    )
+    p.add_argument("--seed", type=int, default=0, help="sampling seed")
+    p.add_argument("--duration-s", type=float, default=60.0, help="simulated time per run (s)")
+    p.add_argument("--override", type=_parse_override, action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument(
+        "--executor",
+        default="process",
+        help="process (default) | thread | inline | dask://HOST:PORT (a running Dask scheduler)",
+    )
+    p.add_argument("--workers", type=int, help="process/thread pool size (default: CPU count)")
+    p.add_argument("--svm-c", type=float, default=KernelParams().C, help="SVM box constraint C")
+    p.add_argument("--beta", type=float, default=SearchParams().beta, help="LP feasibility gain beta")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--apply", type=Path, metavar="SCENARIO_TOML", help="write tuned params into [controller]")
+    return p
+
+
+def parse_args(argv: Sequence[str] | None = None) -> CliConfig:
+    """Parse and validate; bad input exits with status 2 and a one-line message."""
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    names = None if a.params is None else [n.strip() for n in a.params.split(",") if n.strip()]
+    try:
+        space = load_space(a.space, names) if a.space else builtin_space(names or DEFAULT_PARAM_NAMES)
+        cfg = TuneConfig(
+            out_dir=a.out,
+            n_init=a.n_init,
+            sampler=a.sampler,
+            refine_rounds=a.refine_rounds,
+            n_refine=a.n_refine,
+            refine_half_width_u=a.refine_half_width,
+            train_layouts=tuple(range(a.train_layouts)),
+            holdout_layouts=tuple(range(HOLDOUT_SEED_BASE, HOLDOUT_SEED_BASE + a.holdout_layouts)),
+            seed=a.seed,
+            kernel=KernelParams(C=a.svm_c),
+            search=SearchParams(beta=a.beta),
+            progress=not a.no_progress,
+            plots=not a.no_plots,
+        )
+    except (SpaceError, ValueError) as e:
+        parser.error(str(e))
+    if a.workers is not None and a.workers < 1:
+        parser.error(f"--workers must be >= 1, got {a.workers}")
+    return CliConfig(
+        space=space,
+        tune=cfg,
+        eval_spec=EvalSpec(a.scenario, tuple(a.override), a.duration_s),
+        synthetic=a.synthetic,
+        synthetic_delay_s=a.synthetic_delay_s,
+        executor=a.executor,
+        workers=a.workers,
+        apply_to=a.apply,
+    )
+
+
+def _fmt(params: dict[str, float]) -> str:
+    return ", ".join(f"{k}={v:.4g}" for k, v in params.items())
+
+
+def main(cfg: CliConfig) -> int:
+    """Run the tune; returns the process exit status."""
+    evaluator: Evaluator
+    if cfg.synthetic:
+        evaluator = SyntheticEvaluator(cfg.space, delay_s=cfg.synthetic_delay_s)
+    else:
+        try:
+            check_simulator_available()
+        except SimulatorUnavailable as e:
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        evaluator = SimEvaluator(cfg.eval_spec)
+    try:
+        with make_executor(cfg.executor, cfg.workers) as handle:
+            res = tune(cfg.space, evaluator, cfg.tune, handle)
+    except TuneInterrupted as e:
+        print(f"\n{e}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (StoreError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except EvaluationError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_EVAL_FAILED
+    report_path = cfg.tune.out_dir / "report.json"
+    if res.tuned is None:
+        print(f"error: {res.report['message']} (report: {report_path})", file=sys.stderr)
+        return EXIT_NO_FEASIBLE
+    if cfg.tune.plots:
+        from services.tuner.plots import make_figures  # matplotlib only when figures are wanted
+
+        figs = make_figures(res, cfg.space, cfg.tune.out_dir)
+        res.report["figures"] = [str(f) for f in figs]
+        from services.tuner.tune import write_json_atomic
+
+        write_json_atomic(report_path, res.report)
+    rep = res.report
+    cmp = rep["comparison"]
+    print(f"tuned ({rep['tuned']['source']}): {_fmt(res.tuned)}")
+    for name in ("default", "tuned"):
+        tr, ho = cmp[name]["train"], cmp[name]["holdout"]
+        ho_txt = (
+            "n/a"
+            if ho["mean_score"] is None
+            else f"{ho['mean_score']:.2f} feasible {ho['feasible_fraction']:.0%}"
+        )
+        tr_txt = f"{tr['mean_score']:.2f} feasible {tr['feasible_fraction']:.0%}"
+        print(f"  {name:<8} train S {tr_txt} | held-out S {ho_txt}")
+    last = rep["rounds"][-1]
+    print(f"  predicted optimum S {last['predicted_score']:.2f}, simulated {last['simulated_score']:.2f}")
+    print(f"  {rep['budget']['evaluations_run']} evaluations run, report: {report_path}")
+    if cfg.apply_to is not None:
+        try:
+            apply_params(cfg.apply_to, res.tuned)
+        except ApplyError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        print(f"  wrote [controller] {_fmt(res.tuned)} to {cfg.apply_to}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(parse_args()))
