@@ -712,11 +712,15 @@ class _ZenohToken:
 class ZenohBus(Bus):
     """Bus over a ``zenoh.Session`` it owns (closed by ``close()``).
 
-    Publishers are declared once per key and cached. ``express=True`` (default) sends each message
-    at once instead of batching, which is what a control loop wants.
+    Publishers are declared once per key and cached; Zenoh's default QoS applies (reliable, and
+    congestion control DROP: a publisher never blocks, a stale sample is dropped when the link
+    queue is full, which is right for states and setpoints). ``express=False`` (default) lets Zenoh
+    batch: measured here, ``express=True`` lost up to 97 % of a 200-sample burst when both cores were
+    busy while batching lost none, and the one-way latency medians were the same within noise
+    (0.05-0.16 ms across processes either way).
     """
 
-    def __init__(self, session: Any, *, name: str = "zenoh", express: bool = True) -> None:
+    def __init__(self, session: Any, *, name: str = "zenoh", express: bool = False) -> None:
         self._session = session
         self.name = name
         self._express = express
@@ -728,7 +732,7 @@ class ZenohBus(Bus):
         _close_at_shutdown(self)
 
     @classmethod
-    def open(cls, config: Any, *, name: str = "zenoh", express: bool = True) -> ZenohBus:
+    def open(cls, config: Any, *, name: str = "zenoh", express: bool = False) -> ZenohBus:
         """Open a session from a ``zenoh.Config`` (see ``make_zenoh_config``)."""
         try:
             session = _zenoh().open(config)
@@ -881,7 +885,7 @@ def open_bus(
     *,
     default_endpoint: str = DEFAULT_ENDPOINT,
     name: str = "zenoh",
-    express: bool = True,
+    express: bool = False,
 ) -> ZenohBus:
     """Open a ZenohBus from the shared flags (see ``make_zenoh_config``); raises BusConfigError."""
     cfg = make_zenoh_config(mode, connect, listen, config_file, multicast, default_endpoint)

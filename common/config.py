@@ -258,6 +258,19 @@ def scenario_from_dict(data: dict[str, Any], origin: str) -> Scenario:
             known = f" (expected one of: {', '.join(tp.__struct_fields__)})" if tp is not None else ""
             key = name if path == "<root>" else f"{path}.{name}"
             raise ConfigError(f"{origin}: key '{key}': unknown key{known}") from None
+        if msg.startswith("Invalid enum value"):
+            import typing
+
+            parent, _, name = path.rpartition(".")
+            tp = _struct_at(parent)
+            hint = typing.get_type_hints(tp).get(name) if tp is not None else None
+            choices = [a for a in typing.get_args(hint) if isinstance(a, str)] if hint is not None else []
+            if choices:
+                msg = f"{msg}; expected one of: {', '.join(choices)}"
+        if msg.startswith("Object missing required field `"):
+            name = msg.split("`")[1]
+            key = name if path == "<root>" else f"{path}.{name}"
+            raise ConfigError(f"{origin}: key '{key}': missing (required)") from None
         raise ConfigError(f"{origin}: key '{path}': {msg}") from None
     _check_consistency(scenario, origin)
     return scenario

@@ -102,9 +102,10 @@ def bicycle_step(
 
 
 def unicycle_step(x: float, y: float, theta: float, v: float, omega: float, dt: float) -> tuple[float, float, float]:
-    """Exact unicycle integration for constant (v, omega) over dt (a circular arc, or a line for omega 0)."""
-    if abs(omega) < 1e-9:
-        return x + v * dt * math.cos(theta), y + v * dt * math.sin(theta), theta
-    th2 = theta + omega * dt
-    r = v / omega
-    return x + r * (math.sin(th2) - math.sin(theta)), y - r * (math.cos(th2) - math.cos(theta)), th2
+    """Exact unicycle integration for constant (v, omega) over dt: a circular arc, written as the chord
+    v dt sinc(omega dt / 2) along the mean heading theta + omega dt / 2 (no cancellation as omega -> 0)."""
+    half = omega * dt / 2
+    sinc = math.sin(half) / half if abs(half) > 1e-12 else 1.0
+    chord = v * dt * sinc
+    mid = theta + half
+    return x + chord * math.cos(mid), y + chord * math.sin(mid), theta + omega * dt

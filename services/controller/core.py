@@ -104,6 +104,7 @@ class ControlResult:
     h: np.ndarray  # (M,) barrier values of the rows in the QP (m^2)
     kinds: np.ndarray  # (M,) KIND_* of each row
     active: np.ndarray  # (M,) bool: row holds with equality (within 1e-7)
+    cbf_margin: np.ndarray  # (M,) h' + alpha(h) (psi_2 for ihocbf) at the solution; inf for inert rows
     steering_active: bool  # a steering-limit row is active
     solve_time_us: float  # assembly + solve
     iterations: int
@@ -168,6 +169,7 @@ class SafetyController:
         # Boundary stations within the sensing radius of the projection (index window, both directions).
         self._bnd_window = int(math.ceil((c.sensing_radius_m + self.l_m) / (track.length_m / track.n))) + 2
         self.mem = _Memory()
+        self._q = np.zeros(3)
         # Circle slots for the barrier rows: obstacles first (constant), then neighbours, then boundaries.
         mb = self.m_barrier
         self._ox = np.zeros(mb)
@@ -252,6 +254,11 @@ class SafetyController:
         lo[ROW_SLACK] = 0.0
         up[ROW_SLACK] = _INF if self.use_clf else 0.0
         lo[ROW_CLF], up[ROW_CLF] = -_INF, _INF
+
+    def qp_data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The last assembled QP as dense arrays (P, q, A, l, u): min 1/2 z'Pz + q'z s.t. l <= Az <= u.
+        Infinite bounds are +-1e30. For tests and the solver baseline; not used in the step."""
+        return self._P_dense.copy(), self._q.copy(), self._A.copy(), self._l.copy(), self._u.copy()
 
     def reset(self, v_mps: float = 0.0) -> None:
         """Forget the projection hint and the integrated speed (e.g. after a teleport)."""
@@ -394,6 +401,7 @@ class SafetyController:
             qvec = np.array([-c.w_v * a_nom, -c.w_omega * w_nom, 0.0])
         else:
             qvec = np.array([-c.w_v * v_nom, -c.w_omega * w_nom, 0.0])
+        self._q = qvec  # kept for inspection (tests, the cvxpy baseline of the benchmark)
         z_nom = np.array([qvec[0] / -c.w_v, w_nom, 0.0])
         status, zsol, iters = self._solve(qvec, z_nom)
         self.mem.steps += 1
@@ -402,7 +410,9 @@ class SafetyController:
             v = v_now + u1 * dt_s if ihocbf else u1
             v = min(max(v, self.vehicle.v_min_mps), self.vehicle.v_max_mps)
             Az = A @ zsol
-            active = (Az[s0 : s0 + k] - lo[s0 : s0 + k] < 1e-7) & (lo[s0 : s0 + k] > -_INF)
+            live = lo[s0 : s0 + k] > -_INF
+            margin = np.where(live, Az[s0 : s0 + k] - lo[s0 : s0 + k], np.inf)
+            active = margin < 1e-7
             steer_act = abs(w) > 1e-9 and (
                 up[ROW_STEER_POS] - Az[ROW_STEER_POS] < 1e-7 or Az[ROW_STEER_NEG] - lo[ROW_STEER_NEG] < 1e-7
             )
@@ -410,6 +420,7 @@ class SafetyController:
             self.mem.infeasible += 1
             v, w, slack = 0.0, 0.0, 0.0
             active = np.zeros(k, dtype=bool)
+            margin = np.full(k, np.nan)
             steer_act = False
         self.mem.v_prev = v
         delta = steering_from_omega(v, w, self.vehicle.wheelbase_m, self.vehicle.delta_max_rad)
@@ -425,6 +436,7 @@ class SafetyController:
             h=h,
             kinds=kind,
             active=active,
+            cbf_margin=margin,
             steering_active=steer_act,
             solve_time_us=elapsed_us,
             iterations=iters,

@@ -1,0 +1,119 @@
+"""Scenario configuration: every bundled file loads; each kind of error names file, key path, expectation."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common.config import SCENARIO_DIR, load_scenario
+from common.errors import ConfigError
+
+BUNDLED = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+REQUIRED = {"lab", "lab_moved", "boundaries_only", "follow", "overtake", "four_cars"}
+
+
+def test_required_scenarios_are_bundled_and_load():
+    assert REQUIRED <= set(BUNDLED)
+    for name in BUNDLED:
+        sc = load_scenario(name)
+        assert sc.name == name
+        assert sc.cars
+
+
+def test_lab_has_five_obstacles_and_defaults_of_a_1_43_car():
+    sc = load_scenario("lab")
+    assert len(sc.obstacles) == 5
+    assert 0.05 <= sc.vehicle.wheelbase_m <= 0.07
+    assert 0.04 <= sc.vehicle.body_radius_m <= 0.05
+    assert sc.vehicle.v_min_mps >= 0
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    return p
+
+
+LAB_TRACK = (SCENARIO_DIR / "lab.toml").read_text().split("[[obstacles]]")[0]
+
+
+@pytest.mark.parametrize(
+    ("extra", "key", "expect"),
+    [
+        ("[controller]\nalpha_p = 'big'\n", "controller.alpha_p", "Expected `float`, got `str`"),
+        ("[controller]\nalpha_p = -1.0\n", "controller.alpha_p", "> 0.0"),
+        ("[controller]\nmode = 'magic'\n", "controller.mode", "Invalid enum value 'magic'; expected one of: cbf, ihocbf, lookahead, clf_cbf"),
+        ("[controller]\nalhpa_p = 3.0\n", "controller.alhpa_p", "unknown key (expected one of: mode,"),
+        ("[sim]\ndt_s = 0.5\n", "sim.dt_s", "<= 0.02"),
+        ("[vehicle]\nv_min_mps = 0.9\n", "vehicle.v_min_mps", "expected <= vehicle.v_max_mps"),
+    ],
+)
+def test_bad_values_name_file_key_and_expectation(tmp_path, extra, key, expect):
+    p = _write(tmp_path, LAB_TRACK + extra + "\n[[cars]]\nid = 'a'\n")
+    with pytest.raises(ConfigError) as err:
+        load_scenario(str(p))
+    msg = str(err.value)
+    assert str(p) in msg
+    assert f"key '{key}'" in msg
+    assert expect in msg
+
+
+def test_duplicate_car_ids_and_missing_cars(tmp_path):
+    p = _write(tmp_path, LAB_TRACK + "[[cars]]\nid = 'a'\n[[cars]]\nid = 'a'\n")
+    with pytest.raises(ConfigError, match=r"key 'cars.1.id': duplicate car id 'a'"):
+        load_scenario(str(p))
+    p = _write(tmp_path, LAB_TRACK)
+    with pytest.raises(ConfigError, match=r"key 'cars': missing \(required\)"):
+        load_scenario(str(p))
+
+
+def test_track_that_does_not_turn_360_degrees(tmp_path):
+    text = "[track]\nsegments = [{kind='straight', length_m=1.0}, {kind='arc', radius_m=0.5, angle_deg=90}]\n"
+    p = _write(tmp_path, text + "[[cars]]\nid = 'a'\n")
+    with pytest.raises(ConfigError, match=r"key 'track.segments': arcs must turn by \+-360 degrees in all, got 90"):
+        load_scenario(str(p))
+
+
+def test_obstacle_needs_exactly_one_placement(tmp_path):
+    p = _write(tmp_path, LAB_TRACK + "[[obstacles]]\ns_frac = 0.2\nx_m = 1.0\ny_m = 0.0\n[[cars]]\nid = 'a'\n")
+    with pytest.raises(ConfigError, match=r"key 'obstacles.0': expected either s_frac"):
+        load_scenario(str(p))
+
+
+def test_invalid_toml_and_missing_file(tmp_path):
+    p = _write(tmp_path, "[track\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_scenario(str(p))
+    with pytest.raises(ConfigError, match="scenario file not found"):
+        load_scenario(str(tmp_path / "nope.toml"))
+    with pytest.raises(ConfigError, match=r"unknown scenario 'nope'.*bundled scenarios \(.*lab.*\)"):
+        load_scenario("nope")
+
+
+def test_overrides_apply_and_validate():
+    sc = load_scenario("lab", ["controller.alpha_p=5", "controller.mode=lookahead", "cars.0.v_ref_mps=0.3"])
+    assert sc.controller.alpha_p == 5.0
+    assert sc.controller.mode == "lookahead"
+    assert sc.cars[0].v_ref_mps == 0.3
+    with pytest.raises(ConfigError, match=r"--set controller.alpha_p.*key 'controller.alpha_p': Expected `float`"):
+        load_scenario("lab", ["controller.alpha_p=fast"])
+    with pytest.raises(ConfigError, match=r"expected KEY=VALUE"):
+        load_scenario("lab", ["controller.alpha_p"])
+    with pytest.raises(ConfigError, match=r"key path 'cars.7': expected a list index below 1"):
+        load_scenario("lab", ["cars.7.v_ref_mps=0.3"])
+    with pytest.raises(ConfigError, match=r"key 'cars.0.v_ref_mps': expected <= vehicle.v_max_mps"):
+        load_scenario("lab", ["cars.0.v_ref_mps=5"])
+
+
+def test_cli_reports_config_errors_with_status_2_and_no_traceback():
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.sim", "--inprocess", "--set", "controller.alpha_p=abc"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.startswith("error: ")
+    assert "key 'controller.alpha_p'" in proc.stderr

@@ -1,0 +1,146 @@
+"""Closed-loop evidence: bundled scenarios are collision-free and the thesis' findings hold (sec. 4-6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.config import SCENARIO_DIR, load_scenario, replace
+from services.sim.core import simulate, with_random_obstacles
+
+
+def run(name: str, *over: str, duration: float | None = None):
+    return simulate(load_scenario(name, list(over)), duration_s=duration)
+
+
+def car(res, cid: str = "car1") -> dict:
+    return res.summary["cars"][cid]
+
+
+def reaction_distance(res, obstacle: int = 0) -> float:
+    """Distance from the car to an obstacle at the first step where the QP departs from the nominal input."""
+    tr = res.traces["car1"]
+    dev = np.flatnonzero((np.abs(tr["v"][1:] - tr["v_nom"][1:]) > 0.01) | (np.abs(tr["omega"][1:] - tr["omega_nom"][1:]) > 0.05))
+    k = int(dev[0]) + 1
+    ob = res.obstacles[obstacle]
+    return float(np.hypot(tr["x"][k] - ob.x_m, tr["y"][k] - ob.y_m))
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
+def test_bundled_scenarios_are_collision_free_under_clf_cbf(name):
+    res = run(name)
+    assert res.scenario.controller.mode == "clf_cbf"
+    assert not res.summary["collided_any"], res.summary["cars"]
+    for c in res.summary["cars"].values():
+        assert c["qp_infeasible_steps"] == 0
+        assert c["progress"] > 0.5  # nobody is stuck
+        assert c["min_clearance_boundaries_m"] > 0
+
+
+def test_lab_completes_a_lap():
+    c = car(run("lab"))
+    assert c["completed"] and not c["trapped"]
+    assert 15.0 < c["lap_time_s"] < 30.0
+    assert c["min_clearance_obstacles_m"] > 0
+
+
+def test_random_layouts_are_driven_without_collision():
+    sc = load_scenario("lab")
+    for seed in range(3):
+        res = simulate(with_random_obstacles(sc, 5, seed))
+        assert not res.summary["collided_any"], (seed, res.summary["cars"])
+
+
+def test_same_seed_same_trace_bit_for_bit():
+    over = ["sim.pose_noise_m=0.002", "sim.heading_noise_rad=0.01", "sim.steer_lag_s=0.03"]
+    a = run("four_cars", *over, "sim.seed=7", duration=6.0)
+    b = run("four_cars", *over, "sim.seed=7", duration=6.0)
+    c = run("four_cars", *over, "sim.seed=8", duration=6.0)
+    for cid in a.traces:
+        for key, arr in a.traces[cid].items():
+            assert arr.tobytes() == b.traces[cid][key].tobytes(), (cid, key)
+    assert any(a.traces[cid]["x"].tobytes() != c.traces[cid]["x"].tobytes() for cid in a.traces)
+
+
+def test_a_cbf_slows_and_leaves_omega_nominal():
+    res = run("lab", "controller.mode=cbf", duration=5.0)
+    tr = res.traces["car1"]
+    assert not car(res)["collided"]
+    assert tr["v"].min() < 0.5 * tr["v_nom"].max()  # avoids by slowing ...
+    assert np.max(np.abs(tr["omega"] - tr["omega_nom"])) < 1e-6  # ... never by steering
+
+
+@pytest.mark.parametrize("mode", ["ihocbf", "lookahead"])
+def test_b_ihocbf_and_lookahead_steer_around(mode):
+    res = run("lab", f"controller.mode={mode}", duration=6.0)
+    tr = res.traces["car1"]
+    assert not car(res)["collided"]
+    assert np.max(np.abs(tr["omega"] - tr["omega_nom"])) > 1.0
+    first = res.obstacles[0]
+    s_first = res.track.project(first.x_m, first.y_m).s_m
+    assert car(res)["progress"] * res.track.length_m > s_first + 0.2  # got past the first obstacle
+
+
+def test_c_larger_alpha_lets_the_car_come_closer():
+    d = [reaction_distance(run("lab", f"controller.alpha_p={p}", duration=4.0)) for p in (1.0, 3.0, 10.0)]
+    assert d[0] > d[1] > d[2]
+
+
+def test_d_smaller_lookahead_reacts_later_and_inflation_keeps_the_body_clear():
+    d = [reaction_distance(run("lab", f"controller.lookahead_m={l}", duration=4.0)) for l in (0.02, 0.04, 0.08)]
+    assert d[0] < d[1] < d[2]
+    bare = car(run("lab", "controller.lookahead_m=0.2", "controller.lookahead_inflation=false", duration=12.0))
+    inflated = car(run("lab", "controller.lookahead_m=0.2", "controller.lookahead_inflation=true", duration=12.0))
+    assert bare["collided"] and bare["collided_with"].startswith("obstacle")
+    assert not inflated["collided"]
+
+
+def test_e_heavy_speed_weight_keeps_mean_speed_higher():
+    slow = car(run("lab", "controller.w_v=200"))
+    fast = car(run("lab", "controller.w_v=20000"))
+    assert fast["mean_speed_mps"] > slow["mean_speed_mps"] + 0.05
+
+
+def test_f_clf_without_lookahead_tracks_worse():
+    sc = load_scenario("lab", ["cars.0.start_offset_m=0.15"])
+    sc = replace(sc, obstacles=[])
+    cte = {}
+    for l in (0.0, 0.04):
+        cte[l] = simulate(replace(sc, controller={"lookahead_m": l}), duration_s=15.0).summary["cars"]["car1"]["mean_abs_cte_m"]
+    assert cte[0.0] > 3 * cte[0.04]
+
+
+def test_g_excessive_slack_weight_stops_the_car():
+    ok = car(run("lab", "controller.p_slack=10"))
+    stuck = car(run("lab", "controller.p_slack=100000"))
+    assert ok["completed"]
+    assert not stuck["completed"] and stuck["trapped"] and not stuck["collided"]
+
+
+def test_h_larger_q_y_lowers_lateral_error():
+    lo = car(run("lab", "controller.q_y=5"))
+    hi = car(run("lab", "controller.q_y=50"))
+    assert hi["mean_abs_cte_m"] < 0.7 * lo["mean_abs_cte_m"]
+
+
+def test_i_relative_velocity_lets_the_follower_go_faster():
+    st = run("follow", "controller.car_barrier=static")
+    rv = run("follow", "controller.car_barrier=relative_velocity")
+    assert not st.summary["collided_any"] and not rv.summary["collided_any"]
+    assert car(rv, "follower")["mean_speed_mps"] > car(st, "follower")["mean_speed_mps"] + 0.005
+    assert car(rv, "follower")["min_clearance_cars_m"] > 0
+
+
+def test_j_boundaries_only_stays_inside_the_track():
+    res = run("boundaries_only")
+    c = car(res)
+    assert res.summary["sim_time_s"] == pytest.approx(30.0)
+    assert not c["collided"] and c["min_clearance_boundaries_m"] > 0
+    assert c["progress"] == 1.0  # it goes round, steered by the boundaries alone
+    assert np.all(res.traces["car1"]["omega_nom"] == 0.0)
+
+
+def test_k_reference_omega_nominal_tracks_better():
+    zero = car(run("lab", "controller.omega_nominal=zero"))
+    ref = car(run("lab", "controller.omega_nominal=reference"))
+    assert ref["mean_abs_cte_m"] < 0.85 * zero["mean_abs_cte_m"]
