@@ -55,6 +55,7 @@ class CarRun:
 
     @property
     def done(self) -> bool:
+        """Nothing more to learn from this car: crashed, finished its laps, or stuck."""
         return self.collided or self.completed or self.trapped
 
 
@@ -129,7 +130,7 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
         snapshot = [(r.state.x_m, r.state.y_m, r.state.theta_rad, r.state.v_mps) for r in runs]
         commands: list[tuple[float, float]] = []
         for i, r in enumerate(runs):
-            if r.done:
+            if r.collided:  # a crashed car stays where it is; everyone else keeps driving
                 commands.append((0.0, 0.0))
                 continue
             x, y, th, v = snapshot[i]
@@ -166,7 +167,7 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
             tr["status"].append(STATUS_CODES[res.status])
         # Plant update.
         for r, (vc, dc) in zip(runs, commands, strict=True):
-            if r.done:
+            if r.collided:
                 r.state = PlantState(r.state.x_m, r.state.y_m, r.state.theta_rad, 0.0, r.state.delta_rad)
                 continue
             r.state = bicycle_step(r.state, vc, dc, dt, veh, plant)
@@ -174,10 +175,10 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
         t_next = (k + 1) * dt
         # Metrics and collisions on the new states (body circles).
         for i, r in enumerate(runs):
-            if r.done:
+            if r.collided:
                 continue
             st = r.state
-            pr = track.project(st.x_m, st.y_m, r.hint)
+            pr = track.project_local(st.x_m, st.y_m, r.hint) if r.hint is not None else track.project(st.x_m, st.y_m)
             r.hint = pr.index
             ds = (pr.s_m - r.s_prev + track.length_m / 2) % track.length_m - track.length_m / 2
             r.progress_m += ds
