@@ -353,10 +353,17 @@ class SafetyController:
         ox, oy, rr, ovx, ovy, kind = self._ox, self._oy, self._rr, self._ovx, self._ovy, self._kind
         n0 = self.n_obs
         nb = list(neighbours)[: self.n_nb]
+        rel = c.car_barrier == "relative_velocity" and not ihocbf
+        cth, sth = math.cos(th), math.sin(th)
         for j, nbj in enumerate(nb):
             ox[n0 + j], oy[n0 + j] = nbj.x_m, nbj.y_m
-            if c.car_barrier == "relative_velocity" and not ihocbf:
+            # The relative-velocity term only for a car ahead: a car closing in from behind would otherwise
+            # oblige this one to speed away (and make the QP infeasible when it cannot); the car behind
+            # is responsible for that gap through its own row.
+            if rel and (nbj.x_m - x) * cth + (nbj.y_m - y) * sth > 0.0:
                 ovx[n0 + j], ovy[n0 + j] = nbj.vx_mps, nbj.vy_mps
+            else:
+                ovx[n0 + j], ovy[n0 + j] = 0.0, 0.0
         k = n0 + len(nb)
         n_b = 0
         if self.n_bnd:
