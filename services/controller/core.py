@@ -178,6 +178,7 @@ class SafetyController:
         self._ovx = np.zeros(mb)
         self._ovy = np.zeros(mb)
         self._kind = np.zeros(mb, dtype=np.int8)
+        self._behind = np.zeros(max(max_neighbours, 1), dtype=bool)
         no, nn = self.n_obs, self.n_nb
         self._ox[:no], self._oy[:no], self._rr[:no] = self.obs_xy[:, 0], self.obs_xy[:, 1], self.obs_r
         self._rr[no : no + nn] = self.r_car
@@ -291,6 +292,15 @@ class SafetyController:
             self._solver.update_settings(eps_abs=self._eps_coarse, eps_rel=self._eps_coarse)
             iters += int(ws.info.iter)
             status_val = ws.info.status_val
+        if status_val != _OSQP_SOLVED:
+            # A warm start from a very different active set can mislead OSQP's infeasibility test on these
+            # thin feasible sets (near h = 0): retry once from a cold start at the tight tolerance.
+            ws.warm_start(x=np.zeros(3), y=np.zeros(self.m))
+            self._solver.update_settings(eps_abs=self.p.solver_eps, eps_rel=self.p.solver_eps)
+            _quiet_solve(ws)
+            self._solver.update_settings(eps_abs=self._eps_coarse, eps_rel=self._eps_coarse)
+            iters += int(ws.info.iter)
+            status_val = ws.info.status_val
         z = np.array(ws.solution.x)
         if status_val != _OSQP_SOLVED or not np.isfinite(z).all():
             return ("infeasible" if status_val in _OSQP_INFEASIBLE else "solver_failed"), z, iters
@@ -354,16 +364,20 @@ class SafetyController:
         n0 = self.n_obs
         nb = list(neighbours)[: self.n_nb]
         rel = c.car_barrier == "relative_velocity" and not ihocbf
+        behind = self._behind
+        behind[:] = False
         cth, sth = math.cos(th), math.sin(th)
         for j, nbj in enumerate(nb):
             ox[n0 + j], oy[n0 + j] = nbj.x_m, nbj.y_m
+            ahead = (nbj.x_m - x) * cth + (nbj.y_m - y) * sth > 0.0
             # The relative-velocity term only for a car ahead: a car closing in from behind would otherwise
             # oblige this one to speed away (and make the QP infeasible when it cannot); the car behind
             # is responsible for that gap through its own row.
-            if rel and (nbj.x_m - x) * cth + (nbj.y_m - y) * sth > 0.0:
+            if rel and ahead:
                 ovx[n0 + j], ovy[n0 + j] = nbj.vx_mps, nbj.vy_mps
             else:
                 ovx[n0 + j], ovy[n0 + j] = 0.0, 0.0
+            behind[j] = not ahead
         k = n0 + len(nb)
         n_b = 0
         if self.n_bnd:
@@ -393,6 +407,12 @@ class SafetyController:
         # Unused slots and circles beyond the sensing radius stay inert (zero row, no lower bound).
         A[s0 + kk :] = 0.0
         lo[s0 + kk :] = -_INF
+        if self.vehicle.v_min_mps >= 0.0 and behind[: len(nb)].any():
+            # Driving forwards only, the centre moves along the heading, so |c - o| grows for any car
+            # whose centre is behind: this car cannot close that gap, and the row is dropped.
+            idx = s0 + n0 + np.flatnonzero(behind[: len(nb)])
+            A[idx] = 0.0
+            lo[idx] = -_INF
         if n0:
             far = h[:n0] > self._far_h
             if far.any():
