@@ -6,9 +6,10 @@
     args = parser.parse_args(argv)
     sys.exit(guarded(lambda: main(load_config(args))))   # or: run_main(main, cfg)
 
-``UserError`` is the base of every error caused by the user's input (config files, flags); the
-config module subclasses it. ``guarded``/``run_main`` print it as ``error: <message>`` on stderr and
-exit 2 without a traceback; Ctrl-C exits 130 quietly (services do their cleanup in ``finally``).
+``UserError`` (defined in common.errors, re-exported here) is the base of every error caused by the
+user's input (config files, flags); ``common.config.ConfigError`` subclasses it. ``guarded`` and
+``run_main`` print it as ``error: <message>`` on stderr and exit 2 without a traceback; Ctrl-C prints
+"interrupted" and exits 130 (services do their cleanup in ``finally``).
 """
 
 from __future__ import annotations
@@ -21,15 +22,25 @@ from dataclasses import dataclass
 from typing import Literal, NoReturn, TypeVar
 
 from common.bus import DEFAULT_ENDPOINT, ZENOH_MODES, Bus, BusConfigError, open_bus
+from common.errors import UserError
+
+__all__ = [
+    "EXIT_INTERRUPTED",
+    "EXIT_USER_ERROR",
+    "RerunTarget",
+    "UserError",
+    "add_bus_args",
+    "add_rerun_args",
+    "bus_from_args",
+    "guarded",
+    "parse_rerun_target",
+    "run_main",
+]
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 
 T = TypeVar("T")
-
-
-class UserError(Exception):
-    """An error in what the user supplied (file, flag, key path); its message says what and where."""
 
 
 def _endpoint(value: str) -> str:

@@ -45,6 +45,8 @@ class _Message(msgspec.Struct, frozen=True, tag=True, kw_only=True):
     """Base of all wire messages (tag field ``type`` = class name)."""
 
     SCHEMA_VERSION: ClassVar[int] = 1
+    # Redefined by every subclass with its own SCHEMA_VERSION as default (msgspec keeps the position).
+    schema_version: int = 1
 
 
 class CarState(_Message, frozen=True, tag=True, kw_only=True):
@@ -246,12 +248,13 @@ class Decoder(Generic[M]):
             msg = self._decoder.decode(payload)
         except msgspec.DecodeError as e:  # ValidationError is a subclass: classify below
             reason, detail = self._classify(payload, e)
-            return self._drop(reason, detail)
+            self._drop(reason, detail)
+            return None
         if msg.schema_version != self._version:
-            return self._drop(
-                DropReason.SCHEMA_VERSION,
-                f"schema_version {msg.schema_version}, expected {self._version}",
+            self._drop(
+                DropReason.SCHEMA_VERSION, f"schema_version {msg.schema_version}, expected {self._version}"
             )
+            return None
         with self._lock:
             self.decoded += 1
         return msg
@@ -262,7 +265,7 @@ class Decoder(Generic[M]):
             return DropReason.MALFORMED, str(err)
         try:
             raw = msgspec.msgpack.decode(payload)
-        except msgspec.DecodeError as e:  # pragma: no cover - typed decode already parsed it
+        except msgspec.DecodeError as e:  # e.g. a valid map prefix followed by junk bytes
             return DropReason.MALFORMED, str(e)
         if not isinstance(raw, dict) or "type" not in raw:
             return DropReason.MALFORMED, f"not a tagged message map ({err})"
@@ -289,4 +292,3 @@ class Decoder(Generic[M]):
             detail,
             "; further drops of this kind are logged at DEBUG and counted" if first else "",
         )
-        return None

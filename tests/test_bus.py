@@ -375,12 +375,23 @@ def test_guarded_maps_user_error_and_ctrl_c(capsys: pytest.CaptureFixture[str]) 
     assert ei.value.code == 4
 
 
+def test_config_errors_are_user_errors(capsys: pytest.CaptureFixture[str]) -> None:
+    from common import errors
+
+    assert UserError is errors.UserError
+
+    def bad_config() -> None:
+        raise errors.ConfigError("lab.toml: key 'cars[1].id': duplicate car id 'c1'")
+
+    assert guarded(bad_config) == 2
+    assert capsys.readouterr().err == "error: lab.toml: key 'cars[1].id': duplicate car id 'c1'\n"
+
+
 def test_run_main_in_a_real_process_prints_no_traceback() -> None:
     script = textwrap.dedent(
         """
-        from common.cli import UserError, run_main
-        class ConfigError(UserError):
-            pass
+        from common.cli import run_main
+        from common.errors import ConfigError
         def main(cfg):
             raise ConfigError(f"file {cfg!r}: key 'dt_s': expected a number > 0, got -1")
         run_main(main, "lab.toml")

@@ -159,7 +159,9 @@ def test_flags_override_config_file_and_file_overrides_defaults(tmp_path: Path) 
     assert json.loads(cfg.get_json("mode")) == "client"
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9001"]
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is True  # the file said so
-    cfg = make_zenoh_config("peer", connect=["tcp/127.0.0.1:9002"], listen=["tcp/127.0.0.1:9003"], config_file=f)
+    cfg = make_zenoh_config(
+        "peer", connect=["tcp/127.0.0.1:9002"], listen=["tcp/127.0.0.1:9003"], config_file=f
+    )
     assert json.loads(cfg.get_json("mode")) == "peer"
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9002"]
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:9003"]
@@ -231,8 +233,10 @@ def test_garbage_is_dropped_and_counted_and_later_messages_arrive(pair: tuple[Ze
     connect_route(a, b, "test/route")
     a.publish(keys.car_state("c1"), encode(state(seq=1)))
     a.publish(keys.car_state("c1"), b"\x00\xffgarbage")
-    a.publish(keys.car_state("c1"), encode(ControllerStatus(
-        car_id="c1", alive=True, steps=1, infeasible=0, stale_stops=0, dropped_messages=0, t_published_ns=1)))  # fmt: skip
+    other = ControllerStatus(
+        car_id="c1", alive=True, steps=1, infeasible=0, stale_stops=0, dropped_messages=0, t_published_ns=1
+    )
+    a.publish(keys.car_state("c1"), encode(other))
     a.publish(keys.car_state("c1"), encode(state(seq=2)))
     assert wait_until(lambda: out == [1, 2], 5.0), out
     assert dec.dropped == {"malformed": 1, "wrong_type": 1, "schema_version": 0, "invalid": 0}
@@ -303,8 +307,8 @@ with open_bus(connect=[ep], listen=[], name="child") as bus:
     for i in range(n):
         if i == n // 2:
             bus.publish(keys.car_state("c1"), b"\\x00 not msgpack")
-            bus.publish(keys.car_state("c1"), encode(ControllerStatus(
-                car_id="c1", alive=True, steps=0, infeasible=0, stale_stops=0, dropped_messages=0, t_published_ns=0)))
+            bus.publish(keys.car_state("c1"), encode(ControllerStatus(car_id="c1", alive=True, steps=0,
+                infeasible=0, stale_stops=0, dropped_messages=0, t_published_ns=0)))
         t = time.time_ns()
         bus.publish(keys.car_state("c1"), encode(st("c1", i, t)))
         time.sleep(0.001)
@@ -475,7 +479,9 @@ def test_default_hub_processes_find_each_other_and_survive_the_hub_exiting() -> 
         for bus in (a, b, c, d):
             if bus is not None:
                 bus.close()
-    print(f"\nhub holder open {t_open_a:.3f} s; " + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in route.items()))
+    print(
+        f"\nhub holder open {t_open_a:.3f} s; " + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in route.items())
+    )
 
 
 # ---------------------------------------------------------------------------------------------

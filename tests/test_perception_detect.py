@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from services.perception.calibrate import derive_hsv_range
+from services.perception.camera import CameraModel
 from services.perception.detect import (
     CarCalibration,
     Detector,
@@ -262,3 +263,43 @@ def test_four_cars_close_together() -> None:
     for d, t in zip(dets, truths, strict=True):
         assert d.ok and not d.full_frame
         assert math.hypot(d.x_m - t.x_m, d.y_m - t.y_m) < 0.005
+
+
+def test_tilted_camera_with_lens_distortion() -> None:
+    # homography of a slightly tilted camera (scale varies ~10 % across the image) plus barrel distortion
+    base = lab_scene(1280, 720, 1)
+    h = base.camera.world_to_px @ np.array([[1.0, 0.02, 0.0], [-0.01, 1.0, 0.0], [0.03, -0.04, 1.0]])
+    k = np.array([[1100.0, 0.0, 640.0], [0.0, 1100.0, 360.0], [0.0, 0.0, 1.0]])
+    cam_model = CameraModel(1280, 720, h, k, np.array([-0.08, 0.01, 0.0, 0.0, 0.0]))
+    assert abs(cam_model.px_per_m_at(-1.5, 0.8) / cam_model.px_per_m_at(1.5, -0.8) - 1) > 0.1
+    cam = SyntheticCamera(cam_model, base.track, (), base.markers, RenderConfig(), seed=6)
+    pipe = PerceptionPipeline(base.calibrations, cam_model)
+    errs, herrs = [], []
+    for i in range(60):
+        tr = lab_truth(i / 30, 1, speed_mps=1.5)
+        e = pipe.process(cam.render(tr), i / 30).estimates[0]
+        assert e.valid
+        errs.append(math.hypot(e.x_m - tr[0].x_m, e.y_m - tr[0].y_m))
+        herrs.append(_ang(e.theta_rad - tr[0].theta_rad))
+    assert max(errs[3:]) < 0.005 and math.degrees(max(herrs[3:])) < 3.0  # measured ~1 mm, ~1 deg
+    assert pipe.stats.full_frame_searches == 1
+
+
+def test_camera_disconnect_goes_lost_then_recovers() -> None:
+    scene = lab_scene(640, 360, 1)
+    cam = lab_camera(scene, RenderConfig(), seed=2)
+    pipe = PerceptionPipeline(scene.calibrations, scene.camera)
+    statuses = []
+    for i in range(60):
+        t = i / 30
+        frame = None if 10 <= i < 40 else cam.render(lab_truth(t))  # 1 s without frames
+        r = pipe.process(frame, t)
+        statuses.append(r.estimates[0].status)
+        if frame is None:
+            assert r.frame_error is not None and "no frame" in r.frame_error
+            assert r.detections[0].reason == "no_frame"
+    assert statuses[9] == "tracking"
+    assert statuses[10:17] == ["coasting"] * 7  # 7 frames = 0.233 s <= max_coast_s 0.25 s
+    assert set(statuses[18:40]) == {"lost"}
+    assert statuses[40:] == ["tracking"] * 20
+    assert pipe.stats.no_frame == 30 and pipe.stats.misses == {"no_frame": 30}

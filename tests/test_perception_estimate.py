@@ -86,9 +86,8 @@ def test_displacement_heading_lag_compensation(lag: bool) -> None:
     ms = _circle(150, 0.5, 1.5, patches=False)
     states = _feed(ms, p)
     truth = [wrap_angle(1.5 / 0.5 * m.t_s + math.pi / 2) for m in ms]
-    err = [
-        math.degrees(_ang(estimate_at(s, 1, m.t_s, p).theta_rad - t)) for s, m, t in zip(states, ms, truth, strict=True)
-    ]
+    est = [estimate_at(s, 1, m.t_s, p) for s, m in zip(states, ms, strict=True)]
+    err = [math.degrees(_ang(e.theta_rad - t)) for e, t in zip(est, truth, strict=True)]
     steady = float(np.median(err[60:]))
     if lag:
         assert steady < 0.3

@@ -318,9 +318,12 @@ def run_calibrate(cfg: CalibrateConfig) -> list[str]:
         if not cv2.imwrite(str(mask_path), mask_overlay(image, rng, cfg.roi)):
             raise CalibrationError(f"cannot write mask image {mask_path}")
         lines.append(f"mask overlay written to {mask_path}")
-        cam = cal.camera_model()
-        if cam is not None and (cam.width_px, cam.height_px) == (image.shape[1], image.shape[0]):
-            det = Detector([car], cam, DetectorConfig()).detect(image)[0]
+        check_cam = cal.camera_model()
+        if check_cam is not None and (check_cam.width_px, check_cam.height_px) == (
+            image.shape[1],
+            image.shape[0],
+        ):
+            det = Detector([car], check_cam, DetectorConfig()).detect(image)[0]
             if det.ok:
                 head = "" if det.heading_rad is None else f", heading {math.degrees(det.heading_rad):.1f} deg"
                 lines.append(f"check: car {car.car_id} detected at ({det.x_m:.4f}, {det.y_m:.4f}) m{head}")

@@ -12,6 +12,7 @@ and ``pixel_to_world`` undoes it with ``cv2.undistortPoints``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -26,7 +27,10 @@ __all__ = [
 ]
 
 
-def _as_points(points: np.ndarray | tuple | list, name: str) -> np.ndarray:
+PointsLike = np.ndarray | Sequence[Sequence[float]] | Sequence[float]
+
+
+def _as_points(points: PointsLike, name: str) -> np.ndarray:
     """Return points as a float64 (N, 2) array; a single (2,) point becomes (1, 2)."""
     arr = np.asarray(points, dtype=np.float64)
     if arr.ndim == 1 and arr.shape[0] == 2:
@@ -50,7 +54,7 @@ def _normaliser(pts: np.ndarray) -> np.ndarray:
     return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
 
 
-def fit_homography(world_xy: np.ndarray, pixel_uv: np.ndarray) -> np.ndarray:
+def fit_homography(world_xy: PointsLike, pixel_uv: PointsLike) -> np.ndarray:
     """Fit H (3x3, H[2,2] = 1) with ``[u v 1]^T ~ H [x y 1]^T`` by normalised DLT from >= 4 point pairs.
 
     Exact data is reproduced to machine precision. Raises ValueError for fewer than 4 pairs, mismatched
@@ -84,7 +88,7 @@ def fit_homography(world_xy: np.ndarray, pixel_uv: np.ndarray) -> np.ndarray:
     return h / h[2, 2]
 
 
-def fit_scale_factor(world_xy: np.ndarray, pixel_uv: np.ndarray) -> tuple[float, float, float]:
+def fit_scale_factor(world_xy: PointsLike, pixel_uv: PointsLike) -> tuple[float, float, float]:
     """Least-squares fit of the thesis' scale model ``u = u0 + x/s, v = v0 - y/s`` from >= 2 pairs.
 
     Returns (metres_per_px s, u0, v0).
@@ -185,8 +189,8 @@ class CameraModel:
         cls,
         width_px: int,
         height_px: int,
-        pixel_uv: np.ndarray,
-        world_xy: np.ndarray,
+        pixel_uv: PointsLike,
+        world_xy: PointsLike,
         camera_matrix: np.ndarray | None = None,
         dist_coeffs: np.ndarray | None = None,
     ) -> CameraModel:
@@ -216,7 +220,7 @@ class CameraModel:
     def has_distortion(self) -> bool:
         return self.camera_matrix is not None
 
-    def undistort_pixels(self, uv: np.ndarray) -> np.ndarray:
+    def undistort_pixels(self, uv: PointsLike) -> np.ndarray:
         """Raw (distorted) pixels (N,2) -> ideal pixels (N,2); identity without a lens model."""
         pts = _as_points(uv, "pixels")
         if self.camera_matrix is None:
@@ -230,7 +234,7 @@ class CameraModel:
         )
         return out.reshape(-1, 2).astype(np.float64)
 
-    def distort_pixels(self, uv_ideal: np.ndarray) -> np.ndarray:
+    def distort_pixels(self, uv_ideal: PointsLike) -> np.ndarray:
         """Ideal pixels (N,2) -> raw pixels with the OpenCV radial/tangential model (k1,k2,p1,p2,k3)."""
         pts = _as_points(uv_ideal, "pixels")
         if self.camera_matrix is None:
@@ -244,12 +248,12 @@ class CameraModel:
         img, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), k, d)
         return img.reshape(-1, 2).astype(np.float64)
 
-    def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
+    def world_to_pixel(self, xy: PointsLike) -> np.ndarray:
         """World points (N,2) in m -> raw pixel coordinates (N,2)."""
         ideal = _apply_h(self.world_to_px, _as_points(xy, "world points"))
         return self.distort_pixels(ideal) if self.camera_matrix is not None else ideal
 
-    def pixel_to_world(self, uv: np.ndarray) -> np.ndarray:
+    def pixel_to_world(self, uv: PointsLike) -> np.ndarray:
         """Raw pixel coordinates (N,2) -> world points (N,2) in m on the track plane."""
         pts = _as_points(uv, "pixels")
         if self.camera_matrix is not None:

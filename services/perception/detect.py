@@ -3,14 +3,14 @@
 Per car and frame (thesis 7.1.1, made faster and more robust):
   1. If a prior (predicted position) is given, crop a square region of interest around it, convert only
      the crop to HSV, threshold with ``cv2.inRange`` (two ranges when the hue wraps, e.g. red) and label
-     blobs with ``cv2.connectedComponentsWithStats``.
+     blobs (external contours + pixel moments).
   2. Reject blobs of implausible area (bounds from the patch diameter and the local camera scale), extent
      (area / bounding-box area) or aspect ratio, and blobs whose pixels also match another car's
      thresholds (ambiguous colours).
   3. With two patches, pick the front/rear pair whose separation matches the marker layout; the vector
      rear -> front gives the heading, and the reference point follows from the patch offsets.
   4. When there is no prior or the ROI search fails, search the full frame (counted in
-     ``Detection.full_frame``): one HSV conversion of an area-downsampled copy shared by all lost cars
+     ``Detection.full_frame``): one HSV conversion of a downsampled copy shared by all lost cars
      gives candidates that are then refined by the ROI search at full resolution.
 
 Bad frames (None, wrong type/dtype/shape/size) give a failed Detection with a reason, never an exception.
@@ -233,9 +233,10 @@ class Detector:
     def _coarse_hsv(self, frame: np.ndarray) -> np.ndarray:
         k = self.coarse_factor
         if k > 1:
-            small = cv2.resize(
-                frame, (frame.shape[1] // k, frame.shape[0] // k), interpolation=cv2.INTER_AREA
-            )
+            # INTER_LINEAR: 2x2 average around each coarse pixel centre k i + (k-1)/2; ~7x faster than
+            # INTER_AREA at 4K and enough to find candidates, which are refined at full resolution
+            size = (frame.shape[1] // k, frame.shape[0] // k)
+            small = cv2.resize(frame, size, interpolation=cv2.INTER_LINEAR)
         else:
             small = frame
         return cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
@@ -249,23 +250,20 @@ class Detector:
         expected = self._expected_area(cal, scale) / (k * k)
         # looser bounds on the coarse image: the decimation blurs edges and the scale varies over the frame
         lo, hi = 0.5 * self.cfg.area_min_frac * expected, 1.5 * self.cfg.area_max_frac * expected
-        mask = cal.front.mask(hsv_small)
-        n, _, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        if n <= 1:
+        n, comps = _components(cal.front.mask(hsv_small), lo)
+        if n == 0:
             return Detection(
                 cal.car_id, "no_marker", "no pixel matches the front thresholds", full_frame=True
             )
-        areas = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
-        keep = np.nonzero((areas >= lo) & (areas <= hi))[0]
-        if keep.size == 0:
+        comps = [c for c in comps if c.area <= hi]
+        if not comps:
             return Detection(
-                cal.car_id, "implausible_blob", f"{n - 1} blob(s), none of plausible size", full_frame=True
+                cal.car_id, "implausible_blob", f"{n} blob(s), none of plausible size", full_frame=True
             )
-        order = keep[np.argsort(np.abs(np.log(areas[keep] / expected)))][: self.cfg.max_coarse_candidates]
+        comps.sort(key=lambda c: abs(math.log(c.area / expected)))
         last: Detection | None = None
-        for i in order:
-            cu, cv_ = cents[i + 1]
-            u, v = cu * k + (k - 1) / 2, cv_ * k + (k - 1) / 2
+        for c in comps[: self.cfg.max_coarse_candidates]:
+            u, v = c.cx * k + (k - 1) / 2, c.cy * k + (k - 1) / 2
             s = self.camera.px_per_m_at_pixel(u, v)
             det = self._detect_in_window(
                 frame, cal, u, v, self.cfg.roi_half_size_m * s, s, None, acquiring=True
@@ -365,21 +363,19 @@ class Detector:
         rng = cal.front if which == 0 else cal.rear
         assert rng is not None
         name = "front" if which == 0 else "rear"
-        mask = rng.mask(hsv)
-        n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        if n <= 1:
-            return [], ("no_marker", f"no pixel matches the {name} thresholds")
         cfg = self.cfg
-        if n - 1 > cfg.max_mask_components:
-            return [], ("implausible_blob", f"cluttered {name} mask: {n - 1} blobs in the search window")
-        areas = stats[1:, cv2.CC_STAT_AREA]
-        big = np.nonzero(areas >= cfg.area_min_frac * expected)[0]
-        if big.size == 0:
+        n, comps = _components(rng.mask(hsv), cfg.area_min_frac * expected)
+        if n == 0:
+            return [], ("no_marker", f"no pixel matches the {name} thresholds")
+        if n > cfg.max_mask_components:
+            return [], ("implausible_blob", f"cluttered {name} mask: {n} blobs in the search window")
+        if not comps:
             return [], ("no_marker", f"only specks below {cfg.area_min_frac * expected:.0f} px match {name}")
         found: list[_Blob] = []
         n_shape = n_amb = 0
-        for i in big + 1:
-            x, y, w, h, area = (int(t) for t in stats[i])
+        rivals = self._rivals[(cal.car_id, which)]
+        for c in comps:
+            w, h, area = c.w, c.h, c.area
             if (
                 area > cfg.area_max_frac * expected
                 or area < cfg.min_extent * w * h
@@ -387,20 +383,51 @@ class Detector:
             ):
                 n_shape += 1
                 continue
-            rivals = self._rivals[(cal.car_id, which)]
             if rivals:
-                sub = hsv[y : y + h, x : x + w]
-                own = labels[y : y + h, x : x + w] == i
-                worst = max(np.count_nonzero(own & (o.mask(sub) > 0)) for o in rivals)
+                sub_hsv = hsv[c.y : c.y + h, c.x : c.x + w]
+                worst = max(cv2.countNonZero(cv2.bitwise_and(c.own, o.mask(sub_hsv))) for o in rivals)
                 if worst > cfg.ambiguous_frac * area:
                     n_amb += 1
                     continue
-            found.append(_Blob(float(cents[i][0]) + x0, float(cents[i][1]) + y0, area))
+            found.append(_Blob(c.cx + x0, c.cy + y0, area))
         if found:
             return found, ("ok", "")
         if n_amb:
             return [], ("ambiguous", f"{n_amb} {name} blob(s) also match another car's thresholds")
         return [], ("implausible_blob", f"{n_shape} {name} blob(s) of implausible area or shape")
+
+
+@dataclass(frozen=True, eq=False)
+class _Component:
+    x: int  # bounding box in the mask
+    y: int
+    w: int
+    h: int
+    area: int  # pixel count
+    cx: float  # pixel centroid (pixel centres at integer coordinates)
+    cy: float
+    own: np.ndarray  # (h, w) uint8 mask of this component's pixels in its bounding box
+
+
+def _components(mask: np.ndarray, min_area: float) -> tuple[int, list[_Component]]:
+    """8-connected blobs of a binary mask via external contours (much faster than
+    connectedComponentsWithStats in this OpenCV build). Returns (number of blobs, blobs with >= min_area
+    pixels); a blob's pixels are its filled contour AND the mask (holes excluded)."""
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = []
+    for c in contours:
+        x, y, w, h = cv2.boundingRect(c)
+        if w * h < min_area:
+            continue
+        own = np.zeros((h, w), np.uint8)
+        cv2.drawContours(own, [c], -1, 255, cv2.FILLED, offset=(-x, -y))
+        cv2.bitwise_and(own, mask[y : y + h, x : x + w], dst=own)
+        m = cv2.moments(own, binaryImage=True)
+        area = m["m00"]
+        if area < max(min_area, 1.0):
+            continue
+        out.append(_Component(x, y, w, h, int(area), m["m10"] / area + x, m["m01"] / area + y, own))
+    return len(contours), out
 
 
 def _with_full_frame(d: Detection) -> Detection:

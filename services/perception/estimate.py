@@ -43,8 +43,8 @@ def wrap_angle(a: float) -> float:
 
 @dataclass(frozen=True)
 class EstimatorParams:
-    alpha_pos: float = 0.85
-    beta_pos: float = 0.4
+    alpha_pos: float = 0.9
+    beta_pos: float = 0.5
     alpha_heading: float = 0.6
     beta_heading: float = 0.2
     min_displacement_m: float = 0.01  # displacement heading only beyond this (position noise ~0.5 mm)

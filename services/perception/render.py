@@ -366,8 +366,8 @@ class SyntheticCamera:
         for offset, bgr in patches:
             circ = _circle_world(car.x_m + ct * offset, car.y_m + st * offset, r)
             cv2.fillPoly(colour, [_fixed(cam.world_to_pixel(circ) - off)], bgr, cv2.LINE_AA, _SHIFT)
-        col = colour.astype(np.float32)
-        a = alpha.astype(np.float32) * (1.0 / 255.0)
+        col: np.ndarray = colour.astype(np.float32)
+        a: np.ndarray = alpha.astype(np.float32) * (1.0 / 255.0)
         if math.hypot(blur_dx, blur_dy) >= 0.5:
             k = _line_kernel(blur_dx, blur_dy)
             col = cv2.filter2D(col, -1, k, borderType=cv2.BORDER_CONSTANT)
