@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import Scenario, load_scenario, replace
+from common.config import Scenario, load_scenario
 from common.errors import UserError
 
 

@@ -1,0 +1,156 @@
+"""Per-car run metrics shared by the in-process and the real-time simulator (pure; no I/O).
+
+Collision means the car's body (a circle of ``body_radius_m`` about its reference point) touching an
+obstacle, a track boundary or another car's body. Progress is the unwrapped arc length travelled along
+the centreline; a car is *trapped* when it gains less than ``trapped_progress_m`` over
+``trapped_window_s`` before finishing its laps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from common.geometry import Circle, Track
+
+
+def thesis_score(progress: float, completed: bool, delta_v_abs: float, m_safety: float, mean_abs_cte: float,
+                 collided: bool) -> float:
+    """S = 70 r_prog + 100 I_completed - 3 dv_abs - 100 max(0, -m_safety)^2 - 200 |e_cte| - 80 I_collided
+    (thesis sec. 5.2)."""
+    return (
+        70.0 * progress
+        + 100.0 * float(completed)
+        - 3.0 * delta_v_abs
+        - 100.0 * max(0.0, -m_safety) ** 2
+        - 200.0 * mean_abs_cte
+        - 80.0 * float(collided)
+    )
+
+
+@dataclass(frozen=True)
+class MetricParams:
+    body_radius_m: float
+    goal_m: float  # laps * track length
+    trapped_window_s: float
+    trapped_progress_m: float
+    path_offset_m: float = 0.0
+
+
+@dataclass
+class CarMetrics:
+    """Running metrics of one car; feed it true states with :meth:`observe` and commands with
+    :meth:`command`, read :meth:`summary`."""
+
+    car_id: str
+    track: Track
+    obstacles: list[Circle]
+    p: MetricParams
+    hint: int | None = None
+    s_prev: float | None = None
+    progress_m: float = 0.0
+    collided: bool = False
+    collided_with: str = ""
+    completed: bool = False
+    lap_time_s: float | None = None
+    trapped: bool = False
+    min_clear_obs: float = math.inf
+    min_clear_bnd: float = math.inf
+    min_clear_car: float = math.inf
+    sum_abs_cte: float = 0.0
+    sum_speed: float = 0.0
+    n_samples: int = 0
+    delta_v_abs: float = 0.0
+    v_cmd_prev: float | None = None
+    infeasible_steps: int = 0
+    qp_times_us: list[float] = field(default_factory=list)
+    _hist: deque[tuple[float, float]] = field(default_factory=deque)
+
+    def __post_init__(self) -> None:
+        self._obs_xy = np.array([[o.x_m, o.y_m] for o in self.obstacles]).reshape(-1, 2)
+        self._obs_r = np.array([o.radius_m for o in self.obstacles])
+
+    @property
+    def done(self) -> bool:
+        """Nothing more to learn from this car: crashed, finished its laps, or stuck."""
+        return self.collided or self.completed or self.trapped
+
+    def observe(self, t_s: float, x_m: float, y_m: float, v_mps: float, others: list[tuple[str, float, float]]) -> None:
+        """Update with the car's true position at time ``t_s`` and the other cars' (id, x, y)."""
+        tr = self.track
+        pr = tr.project(x_m, y_m) if self.hint is None else tr.project_local(x_m, y_m, self.hint)
+        self.hint = pr.index
+        if self.s_prev is not None:
+            self.progress_m += (pr.s_m - self.s_prev + tr.length_m / 2) % tr.length_m - tr.length_m / 2
+        self.s_prev = pr.s_m
+        body = self.p.body_radius_m
+        clear_b = tr.lane_width_m / 2 - abs(pr.lateral_m) - body
+        self.min_clear_bnd = min(self.min_clear_bnd, clear_b)
+        if self._obs_r.size:
+            d = np.hypot(self._obs_xy[:, 0] - x_m, self._obs_xy[:, 1] - y_m) - self._obs_r - body
+            j = int(np.argmin(d))
+            self.min_clear_obs = min(self.min_clear_obs, float(d[j]))
+            if d[j] < 0 and not self.collided:
+                self.collided, self.collided_with = True, f"obstacle {j}"
+        for oid, ox, oy in others:
+            dc = math.hypot(ox - x_m, oy - y_m) - 2 * body
+            self.min_clear_car = min(self.min_clear_car, dc)
+            if dc < 0 and not self.collided:
+                self.collided, self.collided_with = True, f"car {oid}"
+        if clear_b < 0 and not self.collided:
+            self.collided, self.collided_with = True, "boundary"
+        self.sum_abs_cte += abs(pr.lateral_m - self.p.path_offset_m)
+        self.sum_speed += v_mps
+        self.n_samples += 1
+        if not self.completed and self.progress_m >= self.p.goal_m:
+            self.completed, self.lap_time_s = True, t_s
+        # Trapped: less than trapped_progress_m gained over the last trapped_window_s.
+        self._hist.append((t_s, self.progress_m))
+        while self._hist and self._hist[0][0] < t_s - self.p.trapped_window_s:
+            old = self._hist.popleft()
+            if not self.completed and self.progress_m - old[1] < self.p.trapped_progress_m:
+                self.trapped = True
+
+    def command(self, v_cmd_mps: float, solved: bool, qp_time_us: float | None = None) -> None:
+        """Record a command the car received: |dv| accumulation, QP failures and solve times."""
+        if self.v_cmd_prev is not None:
+            self.delta_v_abs += abs(v_cmd_mps - self.v_cmd_prev)
+        self.v_cmd_prev = v_cmd_mps
+        if not solved:
+            self.infeasible_steps += 1
+        if qp_time_us is not None:
+            self.qp_times_us.append(qp_time_us)
+
+    def summary(self) -> dict[str, Any]:
+        n = max(self.n_samples, 1)
+        progress = min(max(self.progress_m / self.p.goal_m, 0.0), 1.0)
+        mean_cte = self.sum_abs_cte / n
+        m_safety = min(self.min_clear_obs, self.min_clear_bnd)
+        qt = np.array(self.qp_times_us) if self.qp_times_us else np.array([math.nan])
+        return {
+            "collided": self.collided,
+            "collided_with": self.collided_with,
+            "completed": self.completed,
+            "trapped": self.trapped,
+            "progress": progress,
+            "lap_time_s": self.lap_time_s,
+            "min_clearance_obstacles_m": _finite(self.min_clear_obs),
+            "min_clearance_boundaries_m": _finite(self.min_clear_bnd),
+            "min_clearance_cars_m": _finite(self.min_clear_car),
+            "mean_abs_cte_m": mean_cte,
+            "mean_speed_mps": self.sum_speed / n,
+            "delta_v_abs": self.delta_v_abs,
+            "score": thesis_score(progress, self.completed, self.delta_v_abs,
+                                  m_safety if math.isfinite(m_safety) else 0.0, mean_cte, self.collided),
+            "qp_infeasible_steps": self.infeasible_steps,
+            "qp_time_median_us": float(np.median(qt)),
+            "qp_time_p99_us": float(np.percentile(qt, 99)),
+        }
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
