@@ -141,6 +141,13 @@ class SimParams(_Base):
     steer_quantization_rad: NonNeg = 0.0
     pose_noise_m: NonNeg = 0.0
     heading_noise_rad: NonNeg = 0.0
+    # Sim-to-real effects of the real-time simulator (services.sim without --inprocess).
+    state_period_s: Pos | None = None  # state publication period (default dt_s); 1/30 emulates a 30 fps camera
+    state_delay_ms: NonNeg = 0.0  # age of each state when published (acquisition -> processing done)
+    state_drop_prob: Annotated[float, Meta(ge=0.0, lt=1.0)] = 0.0
+    heading_from_displacement: bool = False  # the thesis' camera: atan2 of consecutive measured positions
+    cmd_latency_ms: NonNeg = 0.0  # command received -> applied to the car
+    watchdog_timeout_ms: Pos = 200.0  # car-side: no valid command for this long -> brake to a stop
     trapped_window_s: Pos = 4.0
     trapped_progress_m: NonNeg = 0.03
     stop_when_done: bool = True

@@ -1,7 +1,9 @@
 """``python -m services.sim``: run a scenario.
 
-``--inprocess`` runs the deterministic closed-loop simulator in this process (no bus) and writes the
-summary, trace and plot asked for.
+By default the real-time simulator runs over Zenoh with one controller process spawned per car
+(``--controllers external`` to start them yourself), prints the per-car summary and the latency table
+and exits 0 (1 if a car collided). ``--inprocess`` runs the deterministic closed-loop simulator in this
+process instead (no bus) and writes the summary, trace and plot asked for.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import Scenario, load_scenario
+from common.cli import add_bus_args, add_rerun_args
+from common.config import Scenario, load_scenario, replace
 from common.errors import UserError
 
 
@@ -46,6 +49,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trace", type=Path, default=None, metavar="PATH", help="write per-car arrays (npz) here")
     p.add_argument("--plot", type=Path, default=None, metavar="PATH", help="write a PNG figure here")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    rt = p.add_argument_group("real-time run (without --inprocess)")
+    rt.add_argument("--cars", type=int, default=None, metavar="N",
+                    help="run N cars spread round the track (default: the scenario's cars)")
+    rt.add_argument("--controllers", choices=["spawn", "external"], default="spawn",
+                    help="spawn one controller process per car (default) or wait for external ones")
+    rt.add_argument("--predict", action=argparse.BooleanOptionalAction, default=True,
+                    help="spawned controllers compensate delay (default on)")
+    rt.add_argument("--wait-controllers-s", type=float, default=20.0,
+                    help="how long to wait for every car's controller to appear (default 20 s)")
+    rt.add_argument("--log-dir", type=Path, default=None, help="write spawned controllers' logs here")
+    add_bus_args(p)
+    add_rerun_args(p)
     return p
 
 
@@ -66,12 +81,41 @@ def resolve(args: argparse.Namespace) -> InProcessConfig:
             scenario = with_random_obstacles(scenario, args.random_obstacles, scenario.sim.seed)
         except ValueError as exc:
             raise UserError(f"--random-obstacles {args.random_obstacles}: {exc}") from None
+    if args.cars is not None:
+        if not (1 <= args.cars <= 16):
+            raise UserError(f"--cars: expected 1..16, got {args.cars}")
+        scenario = with_cars(scenario, args.cars)
     if args.duration is not None and not (0 < args.duration <= 3600):
         raise UserError(f"--duration: expected 0 < S <= 3600 seconds, got {args.duration}")
     for flag, path in (("--summary", args.summary), ("--trace", args.trace), ("--plot", args.plot)):
         if path is not None and path.parent and not path.parent.exists():
             raise UserError(f"{flag} {path}: directory {path.parent} does not exist")
     return InProcessConfig(scenario, args.duration, args.summary, args.trace, args.plot, args.quiet)
+
+
+_COLOURS = ("red", "blue", "green", "yellow", "orange", "purple")
+
+
+def with_cars(scenario: Scenario, n: int) -> Scenario:
+    """``n`` cars spread evenly round the track, each a little slower than the one before (car1 is the
+    scenario's first car's speed), so faster cars catch up with slower ones."""
+    from common.geometry import build_track, place_obstacles
+
+    base = scenario.cars[0]
+    track = build_track(scenario.track)
+    obstacle_s = [track.project(o.x_m, o.y_m).s_m for o in place_obstacles(track, scenario.obstacles)]
+    cars = []
+    for i in range(n):
+        s = (i / n) * track.length_m
+        # Start clear of obstacles: nothing within 0.6 m ahead or 0.25 m behind the start line.
+        for _ in range(200):
+            if all(not (-0.25 <= (o - s + track.length_m / 2) % track.length_m - track.length_m / 2 <= 0.6)
+                   for o in obstacle_s):
+                break
+            s = (s + 0.05) % track.length_m
+        cars.append({"id": f"car{i + 1}", "color": _COLOURS[i % len(_COLOURS)], "start_s_frac": s / track.length_m,
+                     "start_offset_m": 0.0, "v_ref_mps": max(base.v_ref_mps * (1 - 0.12 * i), 0.1)})
+    return replace(scenario, cars=cars)
 
 
 def format_summary(summary: dict) -> str:
@@ -121,7 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = resolve(args)
         if not args.inprocess:
-            raise UserError("only --inprocess runs are available in this version; add --inprocess")
+            from services.sim.realtime import run_realtime
+
+            return run_realtime(cfg, args)
         return run_inprocess(cfg)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)

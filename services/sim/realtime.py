@@ -1,0 +1,179 @@
+"""The real-time run behind ``python -m services.sim``: bus, sim node, controller processes, report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from common import keys
+from common.cli import bus_from_args
+from common.errors import UserError
+from services.sim.runtime import SimNode
+
+if TYPE_CHECKING:
+    from services.sim.__main__ import InProcessConfig
+
+REPO = Path(__file__).resolve().parent.parent.parent
+
+
+def child_bus_flags(args: argparse.Namespace) -> list[str]:
+    """Bus flags for spawned controllers: connect to where the sim listens (or the shared default)."""
+    flags: list[str] = []
+    if args.zenoh_config:
+        flags += ["--zenoh-config", args.zenoh_config]
+    if args.zenoh_mode:
+        flags += ["--zenoh-mode", "client" if args.zenoh_mode == "router" else args.zenoh_mode]
+    targets = [ep.replace("0.0.0.0", "127.0.0.1") for ep in args.listen] or list(args.connect)
+    for ep in targets:
+        flags += ["--connect", ep]
+    if args.listen or args.connect:
+        flags += ["--listen", "tcp/127.0.0.1:0"]
+    return flags
+
+
+def spawn_controllers(car_ids: list[str], args: argparse.Namespace, cmd_latency_ms: float) -> list[subprocess.Popen]:
+    procs = []
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    for cid in car_ids:
+        cmd = [sys.executable, "-m", "services.controller", "--car", cid, "--cmd-latency-ms", f"{cmd_latency_ms:.3f}",
+               "--predict" if args.predict else "--no-predict", *child_bus_flags(args)]
+        out: Any = subprocess.DEVNULL
+        if args.log_dir:
+            args.log_dir.mkdir(parents=True, exist_ok=True)
+            out = open(args.log_dir / f"controller-{cid}.log", "w")  # noqa: SIM115 (closed with the process)
+        procs.append(subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT if args.log_dir else None, env=env))
+    return procs
+
+
+def stop_processes(procs: list[subprocess.Popen], timeout_s: float = 5.0) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(2)
+
+
+def wait_for_controllers(bus: Any, car_ids: list[str], timeout_s: float, procs: list[subprocess.Popen]) -> None:
+    """Block until every car's controller liveliness token is seen (or raise UserError)."""
+    alive: set[str] = set()
+    ev = threading.Event()
+
+    def on_token(key: str, up: bool) -> None:
+        try:
+            cid = keys.parse_car_id(key)
+        except ValueError:
+            return
+        (alive.add if up else alive.discard)(cid)
+        if set(car_ids) <= alive:
+            ev.set()
+
+    sub = bus.watch_liveliness(keys.all_controller_liveliness(), on_token)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not ev.wait(0.05):
+            dead = [p for p in procs if p.poll() is not None]
+            if dead:
+                raise UserError(f"a controller process exited with status {dead[0].returncode} before the run started")
+            if time.monotonic() > deadline:
+                missing = sorted(set(car_ids) - alive)
+                raise UserError(f"no controller appeared for car(s) {', '.join(missing)} within {timeout_s:.0f} s "
+                                f"(start: python -m services.controller --car {missing[0]})")
+    finally:
+        sub.close()
+
+
+def format_report(summary: dict, latency_text: str) -> str:
+    from services.sim.__main__ import format_summary
+
+    lines = [format_summary(summary)]
+    extra = [f"{cid}: watchdog trips {c['watchdog_trips']}, stop commands {c['stop_commands']}, "
+             f"commands applied {c['commands_applied']}" for cid, c in summary["cars"].items()]
+    lines += extra
+    lines.append(f"late steps {summary['late_steps']}, dropped messages {summary['dropped_messages']}")
+    lines.append("")
+    lines.append("latency (thesis Table 7.1 rows; wall-clock stamps at every hop):")
+    lines.append(latency_text)
+    return "\n".join(lines)
+
+
+def run_realtime(cfg: InProcessConfig, args: argparse.Namespace) -> int:
+    """Run the scenario in real time over the bus; returns the exit status."""
+    sc = cfg.scenario
+    if cfg.plot_path or cfg.trace_path:
+        raise UserError("--plot and --trace are for --inprocess runs (real-time runs record with --rerun save:PATH)")
+    if not (1.0 <= args.wait_controllers_s <= 300):
+        raise UserError(f"--wait-controllers-s: expected 1..300, got {args.wait_controllers_s}")
+    car_ids = [c.id for c in sc.cars]
+    duration = cfg.duration_s or sc.sim.duration_s or min(30.0, _one_lap_s(sc))
+    viz = None
+    if args.rerun.enabled:
+        from common.viz import Viz
+
+        viz = Viz.from_target(args.rerun, recording_name=f"sim {sc.name}")
+    procs: list[subprocess.Popen] = []
+    stop = threading.Event()
+    old = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        with bus_from_args(args, name="sim") as bus:
+            node = SimNode(bus, sc, viz=viz)
+            node.start()
+            if args.controllers == "spawn":
+                procs = spawn_controllers(car_ids, args, sc.sim.cmd_latency_ms)
+            announcer = threading.Thread(target=_announce_until, args=(node, stop), daemon=True)
+            announcer.start()
+            if not cfg.quiet:
+                print(f"waiting for controllers of {', '.join(car_ids)} ...", flush=True)
+            wait_for_controllers(bus, car_ids, args.wait_controllers_s, procs)
+            if not cfg.quiet:
+                print(f"running '{sc.name}' for up to {duration:.1f} s at {1 / sc.sim.dt_s:.0f} Hz", flush=True)
+            try:
+                node.run(duration, stop, until_done=cfg.duration_s is None and sc.sim.duration_s is None)
+            except KeyboardInterrupt:
+                pass  # report what we have
+            stop.set()
+            summary = node.summary()
+            node.close()
+    finally:
+        stop.set()
+        signal.signal(signal.SIGTERM, old)
+        stop_processes(procs)
+        if viz is not None:
+            viz.close()
+    if cfg.summary_path:
+        cfg.summary_path.write_text(json.dumps(summary, indent=2))
+    if not cfg.quiet:
+        print(format_report(summary, node.latency.format()))
+        if cfg.summary_path:
+            print(f"summary: {cfg.summary_path}")
+        if args.rerun.enabled and args.rerun.mode == "save":
+            print(f"recording: {args.rerun.path} (open with: rerun {args.rerun.path})")
+    return 1 if summary["collided_any"] else 0
+
+
+def _announce_until(node: SimNode, stop: threading.Event) -> None:
+    """Serve the scenario while waiting for controllers (the run loop announces by itself later)."""
+    while not stop.wait(0.25):
+        if node.steps:
+            return
+        node.announce()
+
+
+def _one_lap_s(sc: Any) -> float:
+    from common.geometry import build_track
+    from services.sim.core import default_duration_s
+
+    return default_duration_s(sc, build_track(sc.track))
