@@ -244,12 +244,15 @@ class SimNode:
             if sim.heading_noise_rad > 0:
                 th += float(self.rng.normal(0, sim.heading_noise_rad))
             if sim.heading_from_displacement:
-                # theta = atan2(y_t - y_{t-1}, x_t - x_{t-1}) (thesis eq. 7.1); kept when the car barely moved.
-                if car.prev_meas is not None:
-                    dx, dy = x - car.prev_meas[0], y - car.prev_meas[1]
-                    if math.hypot(dx, dy) > 3 * max(sim.pose_noise_m, 1e-4):
-                        car.heading_est = math.atan2(dy, dx)
-                car.prev_meas = (x, y)
+                # theta = atan2(y_t - y_{t-1}, x_t - x_{t-1}) (thesis eq. 7.1), the earlier position being
+                # the last one at least 5 noise sigmas (>= 2 mm) away, so noise does not dominate at low speed;
+                # the estimate is held while the car barely moves.
+                if car.prev_meas is None:
+                    car.prev_meas = (x, y)
+                dx, dy = x - car.prev_meas[0], y - car.prev_meas[1]
+                if math.hypot(dx, dy) > max(5 * sim.pose_noise_m, 0.002):
+                    car.heading_est = math.atan2(dy, dx)
+                    car.prev_meas = (x, y)
                 th = car.heading_est if car.heading_est is not None else th
             drop = sim.state_drop_prob > 0 and float(self.rng.random()) < sim.state_drop_prob
             car.seq += 1

@@ -1,0 +1,195 @@
+"""Service logic of the sim and controller nodes over the in-memory bus with a manual clock."""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import pytest
+
+from common import keys
+from common.bus import InMemoryHub
+from common.config import load_scenario, to_json
+from common.messages import CarCommand, CarState, Decoder, ScenarioAnnouncement, TimingRecord, encode
+from common.timing import ManualClock
+from services.controller.predict import SentCommand, predict_pose
+from services.controller.service import ControllerNode, ControllerServiceConfig
+from services.sim.core import simulate
+from services.sim.harness import run_inmemory
+from services.sim.runtime import SimNode
+from common.models import unicycle_step
+
+
+def _collect(bus, key_expr, msg_type):
+    got = []
+    dec = Decoder(msg_type)
+    bus.subscribe(key_expr, lambda k, p: got.append(dec.decode(p)))
+    return got
+
+
+def _state(car_id, seq, x, y, th, v, t_ns, delay_ns=0):
+    return CarState(car_id=car_id, seq=seq, x_m=x, y_m=y, theta_rad=th, v_mps=v, omega_radps=0.0,
+                    t_acquired_ns=t_ns, t_processed_ns=t_ns + delay_ns, source="sim")
+
+
+@pytest.fixture
+def lab_controller():
+    hub, clock = InMemoryHub(), ManualClock()
+    sc = load_scenario("lab")
+    test_bus = hub.bus("test")
+    cmds = _collect(test_bus, keys.all_car_cmds(), CarCommand)
+    node = ControllerNode(hub.bus("ctrl"), ControllerServiceConfig("car1", stale_state_ms=100), clock)
+    node.start()
+    test_bus.publish(keys.world_scenario(), encode(ScenarioAnnouncement(scenario_json=to_json(sc),
+                                                                        t_published_ns=clock.now_ns())))
+    return hub, clock, sc, test_bus, cmds, node
+
+
+def test_controller_answers_each_state_with_a_stamped_command(lab_controller):
+    hub, clock, sc, bus, cmds, node = lab_controller
+    assert node.ctrl is not None and hub.alive_tokens == [keys.controller_liveliness("car1")]
+    x, y, th = node.ctrl.track.station(0.2)
+    t = clock.now_ns()
+    clock.advance(0.003)
+    bus.publish(keys.car_state("car1"), encode(_state("car1", 1, x, y, th, 0.4, t, delay_ns=1_000_000)))
+    assert len(cmds) == 1
+    c = cmds[0]
+    assert c.status == "solved" and not c.stop and c.state_seq == 1 and c.v_mps == pytest.approx(0.4)
+    assert c.t_state_acquired_ns <= c.t_state_processed_ns <= c.t_received_ns <= c.t_solve_start_ns \
+        <= c.t_solve_end_ns <= c.t_published_ns
+    # An older (reordered) state is ignored; garbage and wrong-schema payloads are dropped and counted.
+    bus.publish(keys.car_state("car1"), encode(_state("car1", 0, x, y, th, 0.4, t - 5_000_000)))
+    bus.publish(keys.car_state("car1"), b"\x00garbage")
+    bus.publish(keys.car_state("car1"), encode(msgspec.structs.replace(_state("car1", 2, x, y, th, 0.4, t),
+                                                                       schema_version=99)))
+    assert len(cmds) == 1 and node.dropped == 2
+    bus.publish(keys.car_state("car1"), encode(_state("car1", 3, x, y, th, 0.4, clock.now_ns())))
+    assert len(cmds) == 2  # still alive after the bad input
+
+
+def test_controller_stops_on_stale_or_missing_state(lab_controller):
+    hub, clock, sc, bus, cmds, node = lab_controller
+    x, y, th = node.ctrl.track.station(0.2)
+    old = clock.now_ns()
+    clock.advance(0.150)  # the state is 150 ms old on arrival: stale
+    bus.publish(keys.car_state("car1"), encode(_state("car1", 1, x, y, th, 0.4, old)))
+    assert cmds[-1].stop and cmds[-1].status == "stale_stop" and cmds[-1].v_mps == 0.0
+    # Fresh state, then silence: the tick watchdog publishes stop once the state is older than 100 ms.
+    bus.publish(keys.car_state("car1"), encode(_state("car1", 2, x, y, th, 0.4, clock.now_ns())))
+    assert cmds[-1].status == "solved"
+    n = len(cmds)
+    clock.advance(0.090)
+    node.tick()
+    assert len(cmds) == n  # 90 ms: not yet stale
+    clock.advance(0.020)
+    node.tick()
+    assert len(cmds) == n + 1 and cmds[-1].status == "stale_stop" and cmds[-1].stop
+
+
+def test_controller_publishes_stop_when_the_qp_is_infeasible(lab_controller):
+    hub, clock, sc, bus, cmds, node = lab_controller
+    ob = node.ctrl.obs_xy[0]
+    # Just behind obstacle 0's centre, inside its safety circle, driving at it.
+    th = node.ctrl.track.project(ob[0], ob[1]).heading_rad
+    x, y = float(ob[0] - 0.09 * math.cos(th)), float(ob[1] - 0.09 * math.sin(th))
+    bus.publish(keys.car_state("car1"), encode(_state("car1", 1, x, y, th, 0.4, clock.now_ns())))
+    assert cmds[-1].stop and cmds[-1].status in ("infeasible", "solver_failed") and cmds[-1].v_mps == 0.0
+    assert node.infeasible == 1
+
+
+def test_predict_pose_integrates_the_sent_commands():
+    t0 = 1_000_000_000
+    # No commands: measured (v, omega) for the whole horizon.
+    assert predict_pose(0, 0, 0, 0.5, 1.0, t0, t0 + 60_000_000, []) == pytest.approx(
+        (*unicycle_step(0, 0, 0, 0.5, 1.0, 0.06), 0.5))
+    # A stop command effective 20 ms in: 20 ms of motion, then standing still.
+    sent = [SentCommand(t0 + 20_000_000, 0.0, 0.0)]
+    x, y, th, v = predict_pose(0, 0, 0, 0.5, 0.0, t0, t0 + 60_000_000, sent)
+    assert (x, y, th, v) == pytest.approx((0.01, 0.0, 0.0, 0.0))
+    # A command already in force before the state was taken replaces the measured input from the start.
+    sent = [SentCommand(t0 - 5_000_000, 0.2, 0.0)]
+    assert predict_pose(0, 0, 0, 0.5, 0.0, t0, t0 + 100_000_000, sent)[0] == pytest.approx(0.02)
+    assert predict_pose(1, 2, 3, 0.5, 0.0, t0, t0 - 1, sent) == (1, 2, 3, 0.5)
+
+
+def _sim(scenario="lab", over=()):
+    hub, clock = InMemoryHub(), ManualClock()
+    sc = load_scenario(scenario, list(over))
+    node = SimNode(hub.bus("sim"), sc, clock)
+    node.start()
+    return hub, clock, sc, node, hub.bus("test")
+
+
+def _cmd(car_id, seq, v, delta, now, status="solved"):
+    return CarCommand(car_id=car_id, seq=seq, state_seq=0, v_mps=v, omega_radps=0.0, delta_rad=delta,
+                      stop=status != "solved", status=status, t_state_acquired_ns=now, t_state_processed_ns=now,
+                      t_received_ns=now, t_solve_start_ns=now, t_solve_end_ns=now, t_published_ns=now)
+
+
+def test_sim_serves_scenario_publishes_states_and_timing():
+    hub, clock, sc, node, bus = _sim()
+    states = _collect(bus, keys.all_car_states(), CarState)
+    timing = _collect(bus, keys.all_car_timings(), TimingRecord)
+    scen = _collect(bus, keys.world_scenario(), ScenarioAnnouncement)
+    node.announce()
+    assert scen and scen[-1].scenario_json == to_json(sc)
+    node.step()
+    assert len(states) == 1 and states[0].car_id == "car1" and states[0].v_mps == 0.0
+    bus.publish(keys.car_cmd("car1"), encode(_cmd("car1", 1, 0.4, 0.0, clock.now_ns())))
+    for _ in range(10):
+        clock.advance(0.01)
+        node.step()
+    assert len(timing) == 1 and timing[0].cmd_seq == 1
+    assert states[-1].v_mps == pytest.approx(0.4) and states[-1].x_m == pytest.approx(0.04, abs=1e-9)
+
+
+def test_car_side_watchdog_brakes_without_commands_and_a_restarted_controller_rejoins():
+    hub, clock, sc, node, bus = _sim()
+    car = node.cars["car1"]
+    for k in range(1, 11):  # 100 ms of commands
+        bus.publish(keys.car_cmd("car1"), encode(_cmd("car1", k, 0.4, 0.0, clock.now_ns())))
+        clock.advance(0.01)
+        node.step()
+    assert car.v_cmd == 0.4 and car.watchdog_trips == 0
+    for _ in range(19):  # 190 ms of silence: still driving
+        clock.advance(0.01)
+        node.step()
+    assert car.v_cmd == 0.4
+    for _ in range(3):  # past 200 ms: brake
+        clock.advance(0.01)
+        node.step()
+    assert car.watchdog_trips == 1 and car.v_cmd == 0.0 and car.state.v_mps == 0.0
+    # Garbage, a wrong car id on the key, and a replay are dropped and counted; a restarted
+    # controller counting from seq 1 again is accepted after the watchdog time.
+    bus.publish(keys.car_cmd("car1"), b"not msgpack")
+    bus.publish(keys.car_cmd("car1"), encode(_cmd("car2", 50, 0.4, 0.0, clock.now_ns())))
+    assert node.dropped == 2
+    bus.publish(keys.car_cmd("car1"), encode(_cmd("car1", 1, 0.3, 0.0, clock.now_ns())))
+    clock.advance(0.01)
+    node.step()
+    assert car.v_cmd == 0.3 and not car.watchdog_active
+    bus.publish(keys.car_cmd("car1"), encode(_cmd("car1", 1, 0.5, 0.0, clock.now_ns())))  # replay
+    clock.advance(0.01)
+    node.step()
+    assert car.v_cmd == 0.3 and node.replayed == 1
+
+
+def test_inmemory_closed_loop_through_the_services_matches_the_inprocess_sim():
+    """With no sim-to-real effects the service chain is the in-process simulator, lap time included."""
+    sc = load_scenario("lab")
+    s = run_inmemory(sc, 40.0)
+    ref = simulate(sc).summary["cars"]["car1"]
+    c = s["cars"]["car1"]
+    assert c["completed"] and not c["collided"]
+    assert c["lap_time_s"] == pytest.approx(ref["lap_time_s"], abs=0.02)
+    assert c["min_clearance_obstacles_m"] == pytest.approx(ref["min_clearance_obstacles_m"], abs=1e-3)
+
+
+def test_delay_compensation_recovers_what_state_delay_costs():
+    """60 ms state age and heading from consecutive positions (the thesis' camera)."""
+    sc = load_scenario("lab", ["sim.state_delay_ms=60", "sim.heading_from_displacement=true"])
+    on = run_inmemory(sc, 40.0, predict=True)["cars"]["car1"]
+    off = run_inmemory(sc, 40.0, predict=False)["cars"]["car1"]
+    assert not on["collided"] and on["completed"]
+    assert on["lap_time_s"] < off["lap_time_s"] - 1.0
+    assert on["min_clearance_boundaries_m"] > off["min_clearance_boundaries_m"] + 0.02
