@@ -18,6 +18,13 @@ host_dir="$root/build/firmware-host"
 rv_dir="$root/build/firmware-rv32"
 jobs="$(nproc 2>/dev/null || echo 2)"
 
+for tool in cmake ctest cc; do
+    if ! command -v "$tool" >/dev/null 2>&1; then
+        echo "error: $tool not found; install it (Debian: apt-get install -y cmake gcc)" >&2
+        exit 1
+    fi
+done
+
 # Pick a generator only for a fresh build dir (cmake refuses to switch generators later).
 generator_args() {
     if [[ ! -f "$1/CMakeCache.txt" ]] && command -v ninja >/dev/null 2>&1; then

@@ -40,9 +40,13 @@ def ensure_core_library(timeout_s: float = 120.0) -> Path:
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
         except subprocess.TimeoutExpired as e:
-            raise RuntimeError(f"building the firmware core timed out after {timeout_s} s: {' '.join(cmd)}") from e
+            raise RuntimeError(
+                f"building the firmware core timed out after {timeout_s} s: {' '.join(cmd)}"
+            ) from e
         if proc.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}{proc.stderr[-3000:]}")
+            raise RuntimeError(
+                f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}{proc.stderr[-3000:]}"
+            )
     if not lib.is_file():
         raise RuntimeError(f"build finished but {lib} does not exist")
     return lib

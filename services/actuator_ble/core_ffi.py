@@ -237,7 +237,7 @@ class CoreLibrary:
         """The firmware's default calibration for car_id, with actuation fields overridden by name."""
         cfg = CarConfigC()
         self.lib.up2s_car_config_default(ctypes.byref(cfg), car_id)
-        known = {name for name, _ in ActuationConfigC._fields_}
+        known = {f[0] for f in ActuationConfigC._fields_}
         for name, value in act.items():
             if name not in known:
                 raise ValueError(f"unknown actuation config field {name!r}; known: {sorted(known)}")

@@ -117,6 +117,20 @@ class FakeCar:
     def accepted_frames(self) -> list[WireFrame]:
         return [f for f in self.frames if f.result == Result.OK]
 
+    async def run_firmware(
+        self, tick_period_s: float = 0.005, telemetry_period_s: float | None = 0.1
+    ) -> None:
+        """Mimic the firmware's loop(): watchdog tick every tick_period_s, telemetry notify every
+        telemetry_period_s while connected. Runs until cancelled."""
+        loop = asyncio.get_running_loop()
+        next_telemetry = loop.time()
+        while True:
+            self.tick()
+            if telemetry_period_s is not None and self.connected and loop.time() >= next_telemetry:
+                self.notify_telemetry()
+                next_telemetry = loop.time() + telemetry_period_s
+            await asyncio.sleep(tick_period_s)
+
     def notify_telemetry(self) -> bytes:
         """Send one telemetry notification to the subscribed client (as the firmware does at 10 Hz)."""
         frame = self.core.telemetry(self.battery_mv)

@@ -12,10 +12,11 @@ tests/test_actuator_ble_link.py over a fake bleak backend that runs the firmware
   stale meanwhile is replaced by a stop;
 * close() -> a final stop frame, then disconnect.
 
-Every write is reported as a WriteRecord with timestamps from the injected clock (seconds):
-when the command was received, when the write started and when bleak returned. The clock must
-advance at the real-time rate (time.monotonic or an offset of it): staleness deadlines are
-computed with it and then waited for on the event loop. submit() must be called on the event
+Every write is reported as a WriteRecord stamped with the injected common.timing.Clock: wall-clock
+ns (Clock.now_ns, the project's message stamps, so they go straight into TimingRecord /
+common.latency) for command received, write start and write done. Staleness is judged on
+Clock.monotonic_ns, which must advance in real time (WallClock, or an offset of it; not
+ManualClock) because the link waits on the event loop. submit() must be called on the event
 loop's thread (from other threads use loop.call_soon_threadsafe).
 """
 
@@ -25,7 +26,6 @@ import asyncio
 import enum
 import logging
 import math
-import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
@@ -46,10 +46,9 @@ from common.protocol import (
     encode_command,
     next_seq,
 )
+from common.timing import NS_PER_S, Clock, WallClock
 
 log = logging.getLogger(__name__)
-
-Clock = Callable[[], float]
 
 
 def _positive(name: str, value: float) -> None:
@@ -130,17 +129,27 @@ class WriteKind(enum.Enum):
 
 @dataclass(frozen=True, slots=True)
 class WriteRecord:
-    """One BLE write; times in seconds from the link's injected clock."""
+    """One BLE write; stamps are wall-clock ns from the link's Clock.now_ns()."""
 
     seq: int
     kind: WriteKind
     speed_mm_s: int
     steer_mrad: int
-    command_received_s: float  # when the command (or the decision to stop) came in
-    write_start_s: float
-    write_done_s: float  # bleak returned (write-without-response: handed to the stack)
+    command_received_ns: int  # when the command (or the decision to stop) came in
+    write_start_ns: int
+    write_done_ns: int  # bleak returned (write-without-response: handed to the stack)
     ok: bool
     error: str = ""
+
+    @property
+    def ble_write_ms(self) -> float:
+        """Time inside bleak's write call [ms] (the thesis' "BLE communication" row)."""
+        return (self.write_done_ns - self.write_start_ns) / 1e6
+
+    @property
+    def mailbox_ms(self) -> float:
+        """Command received -> write started [ms] (waiting for the previous write to finish)."""
+        return (self.write_start_ns - self.command_received_ns) / 1e6
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,7 +171,8 @@ class _Pending:
     speed_mm_s: int
     steer_mrad: int
     stop: bool
-    received_s: float
+    received_ns: int  # wall clock, for the records
+    received_mono_ns: int  # monotonic equivalent, for the staleness rule
 
 
 class LinkGaveUp(RuntimeError):
@@ -180,20 +190,26 @@ class CarLink:
         self,
         params: LinkParams,
         *,
-        clock: Clock = time.monotonic,
+        clock: Clock | None = None,
         backends: BleakBackends | None = None,
         client_factory: ClientFactory | None = None,
         device_finder: DeviceFinder | None = None,
         on_write: Callable[[WriteRecord], None] | None = None,
         on_telemetry: Callable[[Telemetry], None] | None = None,
+        connect_lock: asyncio.Lock | None = None,
     ) -> None:
+        """connect_lock: share one lock between the links of several cars so that scanning and
+        connecting happen one car at a time (BlueZ handles concurrent scans/connects badly)."""
         self.params = params
-        self._clock = clock
+        self._clock: Clock = clock if clock is not None else WallClock()
+        self._stale_ns = int(params.stale_after_s * NS_PER_S)
+        self._stop_repeat_ns = int(params.stop_repeat_s * NS_PER_S)
         self._backends = backends or BleakBackends()
         self._client_factory = client_factory or self._default_client
         self._device_finder = device_finder or self._default_find
         self._on_write = on_write
         self._on_telemetry = on_telemetry
+        self._connect_lock = connect_lock
 
         self._slot: _Pending | None = None
         self._wake = asyncio.Event()
@@ -203,8 +219,8 @@ class CarLink:
         self._rx_char: BleakGATTCharacteristic | None = None
         self._task: asyncio.Task[None] | None = None
         self._seq = 0
-        self._active_received_s: float | None = None  # received time of the drive command in force
-        self._last_stop_s: float | None = None
+        self._active: _Pending | None = None  # the drive command in force on the car
+        self._last_stop_mono_ns: int | None = None
         self.last_telemetry: Telemetry | None = None
         self._counts = dict.fromkeys(
             (
@@ -224,19 +240,20 @@ class CarLink:
 
     # --- public API ----------------------------------------------------------------------------
     def submit(
-        self, speed_mm_s: int, steer_mrad: int, *, stop: bool = False, received_s: float | None = None
+        self, speed_mm_s: int, steer_mrad: int, *, stop: bool = False, received_ns: int | None = None
     ) -> None:
         """Make this the command to send next (replacing any unsent one). ValueError if out of range.
 
-        received_s: when the command was received (link clock); defaults to now.
+        received_ns: when the command was received (wall clock, Clock.now_ns); defaults to now.
+        An older stamp makes the command correspondingly older for the staleness rule.
         """
         DriveCommand(self.params.car_id, 0, speed_mm_s, steer_mrad, stop)  # validates, names the field
+        now_ns, mono_ns = self._clock.now_ns(), self._clock.monotonic_ns()
+        rx_ns = now_ns if received_ns is None else int(received_ns)
         self._counts["submitted"] += 1
         if self._slot is not None:
             self._counts["superseded"] += 1
-        self._slot = _Pending(
-            speed_mm_s, steer_mrad, stop, self._clock() if received_s is None else received_s
-        )
+        self._slot = _Pending(speed_mm_s, steer_mrad, stop, rx_ns, mono_ns - max(0, now_ns - rx_ns))
         self._wake.set()
 
     def request_stop(self) -> None:
@@ -284,14 +301,14 @@ class CarLink:
                 await asyncio.gather(task, return_exceptions=True)
         client = self._client
         if client is not None and client.is_connected:
-            now = self._clock()
-            await self._write(WriteKind.STOP_SHUTDOWN, 0, 0, True, now)
+            await self._write(WriteKind.STOP_SHUTDOWN, 0, 0, True, self._clock.now_ns())
             try:
                 async with asyncio.timeout(self.params.close_timeout_s):
                     await client.disconnect()
             except (TimeoutError, BleakError, OSError) as e:
                 log.warning("car %d: disconnect failed: %s", self.params.car_id, e)
         self._client = None
+        await self._dispose_old_client()
 
     # --- writer task ---------------------------------------------------------------------------
     async def run(self) -> None:
@@ -305,47 +322,48 @@ class CarLink:
             await self._step()
             if self._closing or not self.connected:
                 continue
-            await self._wait(self._next_deadline_s() - self._clock())
+            await self._wait((self._next_deadline_mono_ns() - self._clock.monotonic_ns()) / NS_PER_S)
 
     async def _step(self) -> None:
         """Send whatever the mailbox and the stale rule call for right now (at most one write)."""
-        p = self.params
         self._wake.clear()
         pending, self._slot = self._slot, None
-        now = self._clock()
+        mono = self._clock.monotonic_ns()
         if pending is not None:
             if pending.stop:
-                await self._send_stop(WriteKind.STOP_REQUESTED, pending.received_s)
-            elif now - pending.received_s >= p.stale_after_s:
+                await self._send_stop(WriteKind.STOP_REQUESTED, pending.received_ns)
+            elif mono - pending.received_mono_ns >= self._stale_ns:
                 self._counts["stale_stops"] += 1
-                await self._send_stop(WriteKind.STOP_STALE, pending.received_s)
+                await self._send_stop(WriteKind.STOP_STALE, pending.received_ns)
             else:
                 ok = await self._write(
-                    WriteKind.DRIVE, pending.speed_mm_s, pending.steer_mrad, False, pending.received_s
+                    WriteKind.DRIVE, pending.speed_mm_s, pending.steer_mrad, False, pending.received_ns
                 )
                 if ok:
-                    self._active_received_s = pending.received_s
+                    self._active = pending
                 elif self._slot is None:
                     self._slot = pending  # retry after reconnect if still fresh by then
-        elif self._active_received_s is not None:
-            if now - self._active_received_s >= p.stale_after_s:
+        elif self._active is not None:
+            if mono - self._active.received_mono_ns >= self._stale_ns:
                 self._counts["stale_stops"] += 1
-                await self._send_stop(WriteKind.STOP_STALE, self._active_received_s + p.stale_after_s)
-        elif self._last_stop_s is None or now - self._last_stop_s >= p.stop_repeat_s:
-            await self._send_stop(WriteKind.STOP_KEEPALIVE, now)
+                # stamp: the moment the command went stale, i.e. when the stop was decided
+                await self._send_stop(WriteKind.STOP_STALE, self._active.received_ns + self._stale_ns)
+        elif self._last_stop_mono_ns is None or mono - self._last_stop_mono_ns >= self._stop_repeat_ns:
+            await self._send_stop(WriteKind.STOP_KEEPALIVE, self._clock.now_ns())
 
-    async def _send_stop(self, kind: WriteKind, received_s: float) -> None:
-        self._active_received_s = None
-        if await self._write(kind, 0, 0, True, received_s):
-            self._last_stop_s = self._clock()
+    async def _send_stop(self, kind: WriteKind, received_ns: int) -> None:
+        self._active = None
+        if await self._write(kind, 0, 0, True, received_ns):
+            self._last_stop_mono_ns = self._clock.monotonic_ns()
 
-    def _next_deadline_s(self) -> float:
+    def _next_deadline_mono_ns(self) -> int:
+        now = self._clock.monotonic_ns()
         if self._slot is not None:
-            return self._clock()
-        if self._active_received_s is not None:
-            return self._active_received_s + self.params.stale_after_s
-        last = self._last_stop_s if self._last_stop_s is not None else self._clock()
-        return last + self.params.stop_repeat_s
+            return now
+        if self._active is not None:
+            return self._active.received_mono_ns + self._stale_ns
+        last = self._last_stop_mono_ns if self._last_stop_mono_ns is not None else now
+        return last + self._stop_repeat_ns
 
     async def _wait(self, timeout_s: float) -> None:
         if timeout_s <= 0 or self._wake.is_set():
@@ -357,13 +375,13 @@ class CarLink:
             pass
 
     async def _write(
-        self, kind: WriteKind, speed_mm_s: int, steer_mrad: int, stop: bool, received_s: float
+        self, kind: WriteKind, speed_mm_s: int, steer_mrad: int, stop: bool, received_ns: int
     ) -> bool:
         client, char = self._client, self._rx_char
         seq = self._seq
         self._seq = next_seq(seq)
         frame = encode_command(DriveCommand(self.params.car_id, seq, speed_mm_s, steer_mrad, stop))
-        start = self._clock()
+        start = self._clock.now_ns()
         error = ""
         try:
             if client is None or char is None:
@@ -373,13 +391,15 @@ class CarLink:
         except (BleakError, TimeoutError, OSError) as e:
             error = f"{type(e).__name__}: {e}"
             log.warning("car %d: write seq %d failed: %s", self.params.car_id, seq, error)
-        done = self._clock()
+        done = self._clock.now_ns()
         ok = not error
         self._counts["writes_ok" if ok else "writes_failed"] += 1
         if not ok:
             self._drop_client()
         if self._on_write is not None:
-            self._on_write(WriteRecord(seq, kind, speed_mm_s, steer_mrad, received_s, start, done, ok, error))
+            self._on_write(
+                WriteRecord(seq, kind, speed_mm_s, steer_mrad, received_ns, start, done, ok, error)
+            )
         return ok
 
     # --- connection management -----------------------------------------------------------------
@@ -404,25 +424,36 @@ class CarLink:
                 await self._sleep_unless_closing(delay)
 
     async def _connect_once(self) -> None:
+        if self._connect_lock is None:
+            await self._connect_unlocked()
+        else:
+            async with self._connect_lock:
+                await self._connect_unlocked()
+
+    async def _connect_unlocked(self) -> None:
         p = self.params
         device = await self._device_finder()
         if device is None:
             raise BleakError(f"car {p.car_id}: {p.address or p.name!r} not found within {p.scan_timeout_s} s")
         client = self._client_factory(device, self._on_disconnected)
-        async with asyncio.timeout(p.connect_timeout_s):
-            await client.connect()
-        rx = client.services.get_characteristic(NUS_RX_CHAR_UUID)
-        if rx is None:
-            await client.disconnect()
-            raise BleakError(f"car {p.car_id}: no NUS RX characteristic {NUS_RX_CHAR_UUID}")
-        tx = client.services.get_characteristic(NUS_TX_CHAR_UUID)
-        if tx is not None:
-            await client.start_notify(tx, self._on_notify)
+        try:
+            async with asyncio.timeout(p.connect_timeout_s):
+                await client.connect()
+                rx = client.services.get_characteristic(NUS_RX_CHAR_UUID)
+                if rx is None:
+                    raise BleakError(f"car {p.car_id}: no NUS RX characteristic {NUS_RX_CHAR_UUID}")
+                tx = client.services.get_characteristic(NUS_TX_CHAR_UUID)
+                if tx is not None:
+                    await client.start_notify(tx, self._on_notify)
+        except (BleakError, TimeoutError, OSError):
+            self._old_client = client  # half-open: disconnect it before the next attempt
+            await self._dispose_old_client()
+            raise
         self._client, self._rx_char = client, rx
         self._counts["connects"] += 1
         # Fresh connection = fresh firmware sequence window; force an immediate stop/command.
-        self._last_stop_s = None
-        self._active_received_s = None
+        self._last_stop_mono_ns = None
+        self._active = None
         self._wake.set()
 
     def _drop_client(self) -> None:
@@ -430,7 +461,7 @@ class CarLink:
             self._old_client = self._client
         self._client = None
         self._rx_char = None
-        self._active_received_s = None
+        self._active = None
 
     async def _sleep_unless_closing(self, delay_s: float) -> None:
         """Backoff sleep (loop time); submit() does not cut it short, close() does."""
@@ -470,7 +501,9 @@ class CarLink:
     # --- bleak defaults --------------------------------------------------------------------------
     async def _default_find(self) -> BLEDevice | None:
         p = self.params
-        kwargs = {} if self._backends.scanner is None else {"backend": self._backends.scanner}
+        kwargs: BleakScanner.ExtraArgs = {}
+        if self._backends.scanner is not None:
+            kwargs["backend"] = self._backends.scanner
         if p.address is not None:
             return await BleakScanner.find_device_by_address(p.address, timeout=p.scan_timeout_s, **kwargs)
         assert p.name is not None
