@@ -18,7 +18,7 @@ demo: $(STAMP)
 	$(BIN)/python -m services.sim --inprocess --scenario lab --summary out/summary.json --plot out/lab.png --trace out/trace.npz
 
 test: $(STAMP)
-	firmware/build_and_test.sh
+	bash firmware/build_and_test.sh
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)

@@ -114,9 +114,8 @@ def test_grbf_sigma_is_the_loo_optimum_among_well_conditioned_widths() -> None:
     losses = {}
     for s in sigma_candidates(U):
         phi = np.exp(-d2 / (2 * s**2))
-        ev = np.linalg.eigvalsh(phi)
-        if ev[0] <= 0 or ev[-1] / ev[0] > MAX_CONDITION:
-            continue
+        if np.linalg.cond(phi, 1) > MAX_CONDITION:
+            break
         # brute-force leave-one-out: refit without point i, predict it
         errs = []
         for i in range(len(y)):

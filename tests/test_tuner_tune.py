@@ -33,8 +33,8 @@ class Counting:
 
 def _cfg(out: Path, **kw: object) -> TuneConfig:
     base = dict(
-        out_dir=out, n_init=25, refine_rounds=2, n_refine=8, train_layouts=(0, 1), holdout_layouts=(1000, 1001),
-        seed=0, progress=False, plots=False,
+        out_dir=out, n_init=25, refine_rounds=2, n_refine=8, train_layouts=(0, 1),
+        holdout_layouts=(1000, 1001), seed=0, progress=False, plots=False,
     )  # fmt: skip
     base.update(kw)
     return TuneConfig(**base)  # type: ignore[arg-type]
@@ -95,27 +95,30 @@ def test_all_infeasible_reports_clearly(tmp_path: Path) -> None:
 def test_all_feasible_uses_constant_H(tmp_path: Path) -> None:
     ev = SyntheticEvaluator(SPACE, infeasible_sum=10.0)
     res = _run(ev, _cfg(tmp_path, refine_rounds=1))
-    assert "all 25 samples feasible" in res.report["models"]["svm_degenerate"]
+    assert "all 34 samples feasible: no SVM possible" in res.report["models"]["svm_degenerate"]  # 25 + 9
     assert np.linalg.norm(SPACE.to_unit(res.tuned) - np.mean([ev.optimum(s) for s in (0, 1)], axis=0)) < 0.05
 
 
 def test_interrupted_run_resumes_without_recomputing(tmp_path: Path) -> None:
     ev = SyntheticEvaluator(SPACE)
+    small = {"n_init": 12, "refine_rounds": 1, "n_refine": 5}
     ref = Counting(ev)
-    res_ref = _run(ref, _cfg(tmp_path / "ref"))
+    res_ref = _run(ref, _cfg(tmp_path / "ref", **small))
     total = ref.calls
-    assert total == res_ref.report["budget"]["evaluations_stored"]
+    assert (
+        total == res_ref.report["budget"]["evaluations_stored"] == (12 + 6 + 1) * 2 + 2 + 2
+    )  # + held-out x2
 
-    for cut in (7, 57, total - 2):  # initial phase, refinement phase, final comparison
+    for cut in (7, 30, total - 2):  # initial phase, refinement phase, final comparison
         out = tmp_path / f"cut{cut}"
         first = Counting(ev, interrupt_at=cut)
         with pytest.raises(TuneInterrupted) as ei:
-            _run(first, _cfg(out))
+            _run(first, _cfg(out, **small))
         assert ei.value.saved == cut - 1
         lines = (out / "samples.jsonl").read_text().splitlines()
         assert len(lines) == 1 + cut - 1  # header + every finished evaluation, nothing else
         second = Counting(ev)
-        res = _run(second, _cfg(out))
+        res = _run(second, _cfg(out, **small))
         assert second.calls == total - (cut - 1)  # nothing finished is recomputed
         assert res.report["budget"]["evaluations_run"] == second.calls
         assert res.tuned == res_ref.tuned  # same deterministic result as the uninterrupted run
@@ -123,7 +126,7 @@ def test_interrupted_run_resumes_without_recomputing(tmp_path: Path) -> None:
         assert len(keys) == len(set(keys)) == total
     # a completed run resumes with zero evaluations
     again = Counting(ev)
-    _run(again, _cfg(tmp_path / "ref"))
+    _run(again, _cfg(tmp_path / "ref", **small))
     assert again.calls == 0
 
 
@@ -146,8 +149,9 @@ def test_truncated_last_line_is_rerun(tmp_path: Path) -> None:
     second = Counting(ev)
     _run(second, cfg)
     assert second.calls == 1
-    recs = [json.loads(x) for x in path.read_text().splitlines()[1:] if x.startswith('{"type": "sample"')]
-    assert len({r["key"] for r in recs}) == first.calls
+    # the damaged line was dropped when the file was reopened: every line parses, no duplicates
+    recs = [json.loads(x) for x in path.read_text().splitlines()[1:]]
+    assert len(recs) == len({r["key"] for r in recs}) == first.calls
 
 
 def test_process_pool_matches_inline(tmp_path: Path) -> None:

@@ -1,7 +1,7 @@
 """ML parameter tuner (thesis chapter 5): SVM feasibility, GRBF score surrogate, LP search, refinement.
 
 Public API (the simulator plugs in through ``Evaluator`` / ``evaluate_sample``):
-    SampleOutcome, Evaluator, EvalSpec, evaluate_sample, SimEvaluator, SyntheticEvaluator, thesis_score
+    SampleOutcome, Evaluator, EvalSpec, evaluate_sample, SimEvaluator, SyntheticEvaluator
     ParamSpec, ParamSpace, builtin_space, load_space
     TuneConfig, tune, make_executor, apply_params
 
@@ -21,7 +21,6 @@ _EXPORTS = {
     "SimEvaluator": "evaluator",
     "SyntheticEvaluator": "evaluator",
     "evaluate_sample": "evaluator",
-    "thesis_score": "evaluator",
     "ParamSpace": "space",
     "ParamSpec": "space",
     "builtin_space": "space",

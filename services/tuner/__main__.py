@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.errors import UserError
 from services.tuner.apply import ApplyError, apply_params
 from services.tuner.evaluator import (
     EvalSpec,
@@ -25,7 +26,6 @@ from services.tuner.evaluator import (
 from services.tuner.runner import EvaluationError, TuneInterrupted, make_executor
 from services.tuner.search import SearchParams
 from services.tuner.space import DEFAULT_PARAM_NAMES, ParamSpace, SpaceError, builtin_space, load_space
-from services.tuner.store import StoreError
 from services.tuner.svm import KernelParams
 from services.tuner.tune import TuneConfig, tune
 
@@ -109,6 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="process (default) | thread | inline | dask://HOST:PORT (a running Dask scheduler)",
     )
     p.add_argument("--workers", type=int, help="process/thread pool size (default: CPU count)")
+    p.add_argument(
+        "--surrogate",
+        choices=["floor", "feasible", "all"],
+        default="floor",
+        help="what the GRBF interpolates: all samples with infeasible ones at the worst feasible score "
+        "(floor, default), feasible samples only, or all samples with raw S",
+    )
     p.add_argument("--svm-c", type=float, default=KernelParams().C, help="SVM box constraint C")
     p.add_argument("--beta", type=float, default=SearchParams().beta, help="LP feasibility gain beta")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -138,6 +145,7 @@ def parse_args(argv: Sequence[str] | None = None) -> CliConfig:
             search=SearchParams(beta=a.beta),
             progress=not a.no_progress,
             plots=not a.no_plots,
+            surrogate=a.surrogate,
         )
     except (SpaceError, ValueError) as e:
         parser.error(str(e))
@@ -160,7 +168,21 @@ def _fmt(params: dict[str, float]) -> str:
 
 
 def main(cfg: CliConfig) -> int:
-    """Run the tune; returns the process exit status."""
+    """Run the tune (and figures, --apply); returns the process exit status. Ctrl-C at any point: 130."""
+    try:
+        return _main(cfg)
+    except TuneInterrupted as e:
+        print(f"\n{e}", file=sys.stderr)
+    except KeyboardInterrupt:  # outside an evaluation batch (fitting, search, figures): nothing to lose
+        print(
+            f"\ninterrupted: finished evaluations are in {cfg.tune.out_dir / 'samples.jsonl'}; "
+            "rerun the same command to resume",
+            file=sys.stderr,
+        )
+    return EXIT_INTERRUPTED
+
+
+def _main(cfg: CliConfig) -> int:
     evaluator: Evaluator
     if cfg.synthetic:
         evaluator = SyntheticEvaluator(cfg.space, delay_s=cfg.synthetic_delay_s)
@@ -174,10 +196,7 @@ def main(cfg: CliConfig) -> int:
     try:
         with make_executor(cfg.executor, cfg.workers) as handle:
             res = tune(cfg.space, evaluator, cfg.tune, handle)
-    except TuneInterrupted as e:
-        print(f"\n{e}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except (StoreError, ValueError) as e:
+    except UserError as e:  # StoreError, ExecutorSpecError: bad --out contents or --executor
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except EvaluationError as e:

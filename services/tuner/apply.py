@@ -18,8 +18,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from common.errors import UserError
 
-class ApplyError(ValueError):
+
+class ApplyError(UserError):
     """The scenario file cannot be updated (message names the file and the reason)."""
 
 

@@ -23,7 +23,8 @@ from services.tuner.space import ParamSpace
 class SampleOutcome:
     """Result of one closed-loop run with one parameter set on one obstacle layout.
 
-    feasible: lap completed, no collision and every QP solved. score: the thesis' S (higher is better).
+    feasible: lap completed, no collision and every QP solved. score: the thesis' S (higher is better,
+    sec. 5.2; computed by the simulator, ``services.sim.core.thesis_score``).
     metrics: free-form numbers for the report (units in the key names).
     """
 
@@ -37,42 +38,6 @@ class SampleOutcome:
 
 
 Evaluator = Callable[[dict[str, float], int], SampleOutcome]
-
-
-@dataclass(frozen=True)
-class ScoreWeights:
-    """Weights of the thesis' score S (chapter 5.2)."""
-
-    progress: float = 70.0
-    completed: float = 100.0
-    dv_abs: float = 3.0
-    safety: float = 100.0
-    cte: float = 200.0
-    collided: float = 80.0
-
-
-def thesis_score(
-    progress_ratio: float,
-    completed: bool,
-    dv_abs_mps: float,
-    safety_margin_m: float,
-    mean_abs_cte_m: float,
-    collided: bool,
-    w: ScoreWeights = ScoreWeights(),
-) -> float:
-    """S = 70 r_prog + 100 I_completed - 3 dv_abs - 100 max(0, -m_safety)^2 - 200 |e_cte| - 80 I_collided.
-
-    progress_ratio in [0, 1]; dv_abs_mps: accumulated |delta v| (m/s); safety_margin_m: min clearance to
-    obstacles and track boundaries (m, negative = penetration); mean_abs_cte_m: mean |cross-track error| (m).
-    """
-    return (
-        w.progress * progress_ratio
-        + w.completed * float(completed)
-        - w.dv_abs * dv_abs_mps
-        - w.safety * max(0.0, -safety_margin_m) ** 2
-        - w.cte * abs(mean_abs_cte_m)
-        - w.collided * float(collided)
-    )
 
 
 @dataclass(frozen=True)

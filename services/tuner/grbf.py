@@ -4,7 +4,8 @@ f(u) = m + sum_i w_i exp(-||u - u_i||^2 / (2 sigma^2)), with the weights from th
 Phi w = y - m, Phi_ji = exp(-||u_j - u_i||^2 / (2 sigma^2)), so f(u_j) = y_j exactly. m is the sample
 mean: a constant offset (a departure from the thesis' pure sum) so that f tends to the mean score, not
 to 0, away from the samples. sigma (normalised units) is chosen by leave-one-out cross-validation
-(Rippa's closed form e_i = c_i / (Phi^-1)_ii) among the widths whose Phi stays well conditioned.
+(Rippa's closed form e_i = c_i / (Phi^-1)_ii) among the widths whose Phi stays well conditioned
+(1-norm condition number <= MAX_CONDITION; it grows with sigma, so the scan stops at the first failure).
 """
 
 from __future__ import annotations
@@ -52,16 +53,18 @@ def _dedupe(U: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[NDArray, ND
     return U[idx], y_mean
 
 
-def _solve(phi: NDArray, b: NDArray) -> tuple[NDArray, NDArray] | None:
-    """Cholesky solve with one refinement step; also returns diag(Phi^-1). None if not PD."""
+def _solve(phi: NDArray, b: NDArray) -> tuple[NDArray, NDArray, float] | None:
+    """Cholesky solve with one refinement step. Returns (w, diag(Phi^-1), 1-norm condition number),
+    or None if Phi is not numerically positive definite."""
     try:
         cho = sla.cho_factor(phi, lower=True, check_finite=False)
     except sla.LinAlgError:
         return None
     w = sla.cho_solve(cho, b, check_finite=False)
     w = w + sla.cho_solve(cho, b - phi @ w, check_finite=False)
-    inv_diag = np.diag(sla.cho_solve(cho, np.eye(phi.shape[0]), check_finite=False))
-    return w, inv_diag
+    inv = sla.cho_solve(cho, np.eye(phi.shape[0]), check_finite=False)
+    cond = float(np.abs(phi).sum(axis=0).max() * np.abs(inv).sum(axis=0).max())
+    return w, np.diag(inv).copy(), cond
 
 
 def sigma_candidates(U: NDArray[np.float64], n: int = 24) -> NDArray[np.float64]:
@@ -93,14 +96,14 @@ def fit_grbf(
         phi = np.exp(-d2 / (2.0 * s**2))
         sol = _solve(phi, b)
         if sol is None:
-            continue
-        w, inv_diag = sol
+            break  # wider Gaussians are only worse conditioned
+        w, inv_diag, cond = sol
         loo = float(np.sqrt(np.mean((w / inv_diag) ** 2)))
-        ev = np.linalg.eigvalsh(phi)
-        well_conditioned = ev[0] > 0 and ev[-1] / ev[0] <= MAX_CONDITION
         if fallback is None:
             fallback = (loo, float(s), w)  # narrowest width: best conditioned, used if none qualify
-        if well_conditioned and (best is None or loo < best[0]):
+        if cond > MAX_CONDITION:
+            break
+        if best is None or loo < best[0]:
             best = (loo, float(s), w)
     chosen = best or fallback
     if chosen is None:

@@ -149,7 +149,8 @@ def _score_plot(
         ax.contour(X, Y, Hg, levels=[0.0], colors="r", linewidths=1.5, linestyles="--")
     if U.shape[0]:
         sx, sy = _phys(space, U)
-        ax.scatter(sx, sy, c="w", s=8, edgecolors="k", linewidths=0.3)
+        ax.scatter(sx[feas], sy[feas], c="w", s=9, edgecolors="k", linewidths=0.3, label="feasible")
+        ax.scatter(sx[~feas], sy[~feas], c="k", marker="x", s=12, linewidths=0.8, label="infeasible")
         ok = np.where(feas, y, -np.inf)
         if np.isfinite(ok).any():
             i = int(np.argmax(ok))
@@ -160,7 +161,7 @@ def _score_plot(
     f_pred = float(m.f.f(u_pred)[0])
     ax.scatter(cx, cy, marker="X", s=140, c="r", edgecolors="w", label=f"predicted optimum {f_pred:.1f}")
     _decorate(ax, space)
-    ax.set_title(title + "\n(dashed red: SVM boundary H = 0)", fontsize=9)
+    ax.set_title(title + "\n(dashed red: SVM boundary H = 0; surface fitted on feasible sets)", fontsize=9)
     ax.legend(loc="best", fontsize=8)
     return _save(fig, path)
 

@@ -26,6 +26,7 @@ from concurrent.futures import (
 from dataclasses import dataclass
 from typing import Any, TextIO
 
+from common.errors import UserError
 from services.tuner.evaluator import Evaluator, SampleOutcome
 from services.tuner.store import ResultStore, sample_key
 
@@ -43,6 +44,10 @@ class TuneInterrupted(KeyboardInterrupt):
 
 class EvaluationError(RuntimeError):
     """The evaluator raised for one sample (message names the parameters and the layout)."""
+
+
+class ExecutorSpecError(UserError):
+    """The --executor value is not usable (message names it and what was expected)."""
 
 
 class InlineExecutor(Executor):
@@ -92,22 +97,22 @@ def make_executor(spec: str, workers: int | None = None) -> Iterator[ExecutorHan
         address = spec[len("dask://") :]
         host, _, port = address.rpartition(":")
         if not host or not port.isdigit():
-            raise ValueError(f"--executor {spec!r}: expected dask://HOST:PORT")
+            raise ExecutorSpecError(f"--executor {spec!r}: expected dask://HOST:PORT")
         try:
             from distributed import Client
         except ModuleNotFoundError as e:
-            raise ValueError("--executor dask://...: the 'distributed' package is not installed") from e
+            raise ExecutorSpecError("--executor dask://...: package 'distributed' is not installed") from e
         try:
             client = Client(f"tcp://{address}", timeout=10, set_as_default=False)
         except OSError as e:
-            raise ValueError(f"--executor {spec!r}: cannot reach the Dask scheduler ({e})") from e
+            raise ExecutorSpecError(f"--executor {spec!r}: cannot reach the Dask scheduler ({e})") from e
         try:
             threads = sum(client.nthreads().values()) or 1
             yield ExecutorHandle(client.get_executor(pure=False), 2 * threads)
         finally:
             client.close()
     else:
-        raise ValueError(f"--executor {spec!r}: expected process, thread, inline or dask://HOST:PORT")
+        raise ExecutorSpecError(f"--executor {spec!r}: expected process, thread, inline or dask://HOST:PORT")
 
 
 class Progress:
@@ -188,11 +193,11 @@ def run_evaluations(
     try:
         while True:
             while len(pending) < handle.max_in_flight:
-                i = next(queue, None)
-                if i is None:
+                nxt = next(queue, None)
+                if nxt is None:
                     break
-                params, seed = tasks[i]
-                pending[handle.executor.submit(_timed_call, evaluator, params, seed)] = i
+                params, seed = tasks[nxt]
+                pending[handle.executor.submit(_timed_call, evaluator, params, seed)] = nxt
             if not pending:
                 break
             done, _ = wait(list(pending), return_when=FIRST_COMPLETED)

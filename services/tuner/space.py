@@ -18,10 +18,12 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import UserError
+
 Sampler = Literal["lhs", "random"]
 
 
-class SpaceError(ValueError):
+class SpaceError(UserError):
     """A parameter-space definition is invalid (message names the file and key)."""
 
 
@@ -49,16 +51,16 @@ class ParamSpec:
 
 
 # Built-in ranges. alpha_p/alpha_q are the thesis' (chapter 5: p in [0.1, 15], q in [0.1, 2.5], default
-# (3.0, 1.0)). The others are placeholders for a 1:43 car until the controller config provides its
-# own defaults; override them with a space file (``--space``).
+# (3.0, 1.0)). The defaults of the others match common.config.ControllerParams; their ranges are a
+# judgement call for a 1:43 car (weights and gains on a log scale). Override with a space file (--space).
 BUILTIN_PARAMS: dict[str, ParamSpec] = {
     "alpha_p": ParamSpec("alpha_p", 0.1, 15.0, 3.0),
     "alpha_q": ParamSpec("alpha_q", 0.1, 2.5, 1.0),
-    "lookahead_m": ParamSpec("lookahead_m", 0.01, 0.15, 0.05),
-    "w_v": ParamSpec("w_v", 1.0, 5000.0, 200.0, log=True),
-    "clf_eps": ParamSpec("clf_eps", 0.05, 10.0, 1.0, log=True),
+    "lookahead_m": ParamSpec("lookahead_m", 0.005, 0.12, 0.04),
+    "w_v": ParamSpec("w_v", 10.0, 2.0e4, 2000.0, log=True),
+    "clf_eps": ParamSpec("clf_eps", 0.1, 20.0, 2.0, log=True),
     "p_slack": ParamSpec("p_slack", 0.1, 1.0e4, 10.0, log=True),
-    "q_y": ParamSpec("q_y", 0.5, 50.0, 5.0, log=True),
+    "q_y": ParamSpec("q_y", 1.0, 500.0, 50.0, log=True),
 }
 DEFAULT_PARAM_NAMES: tuple[str, ...] = ("alpha_p", "alpha_q")
 
@@ -102,11 +104,11 @@ class ParamSpace:
 
     def from_unit(self, u: NDArray[np.float64] | Sequence[float]) -> dict[str, float]:
         """u in [-1, 1]^d -> physical dict (clipped to the bounds so rounding never leaves the box)."""
-        u = np.clip(np.asarray(u, dtype=float).reshape(-1), -1.0, 1.0)
-        if u.shape[0] != self.dim:
-            raise ValueError(f"expected {self.dim} coordinates, got {u.shape[0]}")
+        uu = np.clip(np.asarray(u, dtype=float).reshape(-1), -1.0, 1.0)
+        if uu.shape[0] != self.dim:
+            raise ValueError(f"expected {self.dim} coordinates, got {uu.shape[0]}")
         lo, hi, lg = self._bounds_t()
-        t = lo + (u + 1.0) * 0.5 * (hi - lo)
+        t = lo + (uu + 1.0) * 0.5 * (hi - lo)
         x = np.where(lg, 10.0**t, t)
         return {p.name: float(min(max(xi, p.low), p.high)) for p, xi in zip(self.params, x, strict=True)}
 

@@ -15,12 +15,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
+from common.errors import UserError
 from services.tuner.evaluator import SampleOutcome
 
 FORMAT_VERSION = 1
 
 
-class StoreError(RuntimeError):
+class StoreError(UserError):
     """The results file cannot be used (message names the file and the problem)."""
 
 
@@ -68,6 +69,7 @@ class ResultStore:
                         f"{path}: written with a different {key} ({old.get(key)!r} != {header[key]!r}); "
                         "use a new --out directory or delete the file"
                     )
+            good = [lines[0]]
             for line in lines[1:]:
                 try:
                     rec = json.loads(line)
@@ -75,11 +77,18 @@ class ResultStore:
                     records[rec["key"]] = StoredSample(
                         rec["key"], dict(rec["params"]), int(rec["layout_seed"]), out, str(rec["phase"])
                     )
+                    good.append(line)
                 except (json.JSONDecodeError, KeyError, TypeError, ValueError):
                     skipped += 1  # a line cut short by a hard kill: that sample is simply re-run
+            if skipped or not content.endswith("\n"):
+                # drop damaged lines (atomic rewrite) so every line of the file stays valid JSON
+                tmp = path.with_name(path.name + ".tmp")
+                with tmp.open("w", encoding="utf-8") as f:
+                    f.write("\n".join(good) + "\n")
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.replace(tmp, path)
             fh = path.open("a", encoding="utf-8")
-            if not content.endswith("\n"):
-                fh.write("\n")  # terminate a partial last line so the next record starts clean
         else:
             path.parent.mkdir(parents=True, exist_ok=True)
             fh = path.open("w", encoding="utf-8")
@@ -90,7 +99,7 @@ class ResultStore:
         store.skipped_lines = skipped
         if skipped:
             print(
-                f"warning: {path}: ignored {skipped} unreadable line(s); those samples re-run",
+                f"warning: {path}: dropped {skipped} unreadable line(s); those samples re-run",
                 file=sys.stderr,
             )
         return store
@@ -104,10 +113,11 @@ class ResultStore:
     ) -> None:
         """Write one record and fsync it before returning (it survives Ctrl-C and power loss)."""
         key = sample_key(params, layout_seed)
+        clean = {k: float(v) for k, v in params.items()}
         rec = {
             "type": "sample",
             "key": key,
-            "params": {k: float(v) for k, v in params.items()},
+            "params": clean,
             "layout_seed": int(layout_seed),
             "feasible": outcome.feasible,
             "score": outcome.score,
@@ -118,7 +128,7 @@ class ResultStore:
         self._fh.write(json.dumps(rec) + "\n")
         self._fh.flush()
         os.fsync(self._fh.fileno())
-        self.records[key] = StoredSample(key, dict(rec["params"]), int(layout_seed), outcome, phase)
+        self.records[key] = StoredSample(key, clean, int(layout_seed), outcome, phase)
 
     def close(self) -> None:
         self._fh.close()

@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from sklearn.svm import SVC
 
 
 @dataclass(frozen=True)
@@ -81,6 +80,8 @@ def fit_feasibility(
             degenerate=f"all {labels.size} samples {cls}: no SVM possible, "
             f"H = {1 if n_pos else -1} everywhere",
         )
+    from sklearn.svm import SVC  # lazy: keeps `--help` and worker start-up fast
+
     svc = SVC(kernel="precomputed", C=kp.C)
     svc.fit(poly_kernel(U, U, kp), labels)
     # sklearn orders classes_ = [-1, 1]; decision_function > 0 means class +1, with dual_coef_ = a_i y_i.

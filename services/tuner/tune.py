@@ -1,8 +1,9 @@
 """The tuning pipeline (thesis chapter 5, extended to several layouts and refinement rounds).
 
-1. Sample n_init parameter sets (Latin hypercube or random) and run each on the K training layouts;
-   a set is feasible (+1) only if every layout is, and its score is the mean S over the layouts.
-2. Fit the SVM feasibility model H and the GRBF score surrogate f (normalised coordinates).
+1. Sample n_init parameter sets (the defaults + a Latin hypercube or random sample) and run each on
+   the K training layouts; a set is feasible (+1) only if every layout is, its score is the mean S.
+2. Fit the SVM feasibility model H and the GRBF score surrogate f (normalised coordinates; infeasible
+   sets enter f at the worst feasible score by default, see surrogate_targets).
 3. LP search from several starts for the predicted optimum u*.
 4. Refinement rounds: sample u* and n_refine points in a shrinking box around it, refit, search again.
 5. Tuned = best simulated feasible parameter set; compare it with the defaults on the training and
@@ -16,7 +17,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,12 +48,16 @@ class TuneConfig:
     search: SearchParams = field(default_factory=SearchParams)
     progress: bool = True
     plots: bool = True
+    include_default: bool = True  # the defaults are one of the n_init initial sets (a known reference)
+    surrogate: Literal["floor", "feasible", "all"] = "floor"  # what the GRBF interpolates: surrogate_targets
 
     def __post_init__(self) -> None:
         if self.n_init < 2:
             raise ValueError(f"n_init must be >= 2, got {self.n_init}")
         if self.refine_rounds < 0 or self.n_refine < 0:
             raise ValueError("refine_rounds and n_refine must be >= 0")
+        if self.surrogate not in ("floor", "feasible", "all"):
+            raise ValueError(f"surrogate must be floor, feasible or all, got {self.surrogate!r}")
         if not self.train_layouts:
             raise ValueError("train_layouts must not be empty")
         if set(self.train_layouts) & set(self.holdout_layouts):
@@ -104,9 +109,28 @@ def aggregate(outcomes: Sequence[SampleOutcome]) -> tuple[bool, float]:
     return all(o.feasible for o in outcomes), float(np.mean([o.score for o in outcomes]))
 
 
-def fit_models(data: Dataset, kernel: KernelParams) -> Models:
-    ok = data.feasible if data.feasible.sum() >= 2 else np.ones_like(data.feasible)
-    return Models(fit_feasibility(data.U, data.feasible, kernel), fit_grbf(data.U[ok], data.score[ok]))
+def surrogate_targets(data: Dataset, mode: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Points and values the GRBF interpolates.
+
+    ``floor`` (default): every sample, infeasible ones valued at the worst feasible score, so the
+    surface is low where runs failed without the -100-ish cliff of S that makes Gaussians ring.
+    ``feasible``: feasible samples only (the surface extrapolates freely into failed regions).
+    ``all``: every sample with its raw S (the thesis' plain choice).
+    """
+    feas = data.feasible
+    if mode == "all" or feas.sum() < 2:
+        return data.U, data.score
+    if mode == "feasible":
+        return data.U[feas], data.score[feas]
+    if mode == "floor":
+        return data.U, np.where(feas, data.score, np.min(data.score[feas]))
+    raise ValueError(f"unknown surrogate mode {mode!r}; expected floor, feasible or all")
+
+
+def fit_models(data: Dataset, kernel: KernelParams, surrogate: str = "floor") -> Models:
+    return Models(
+        fit_feasibility(data.U, data.feasible, kernel), fit_grbf(*surrogate_targets(data, surrogate))
+    )
 
 
 def _layout_summary(outcomes: Sequence[SampleOutcome], layouts: Sequence[int]) -> dict[str, Any]:
@@ -157,11 +181,14 @@ def tune(
     ) as store:
 
         def evaluate_sets(
-            U: NDArray[np.float64], phase: str, first_predicted: bool = False
+            U: NDArray[np.float64],
+            phase: str,
+            first_predicted: bool = False,
+            extra: Sequence[dict[str, float]] = (),
         ) -> list[tuple[bool, float]]:
-            """Evaluate parameter sets on every training layout and add them to the dataset."""
+            """Evaluate ``extra`` (exact values) and U's parameter sets on every training layout."""
             nonlocal new_runs
-            params = [space.from_unit(u) for u in np.atleast_2d(U)]
+            params = [dict(p) for p in extra] + [space.from_unit(u) for u in np.atleast_2d(U)]
             predicted_flags.extend(first_predicted and j == 0 for j in range(len(params)))
             tasks = [(p, s) for p in params for s in K]
             outs, n = run_evaluations(tasks, evaluator, handle, store, phase, cfg.progress)
@@ -179,20 +206,21 @@ def tune(
         def dataset() -> Dataset:
             return Dataset(np.array(U_list), list(P_list), np.array(S_list), np.array(F_list, dtype=bool))
 
-        evaluate_sets(space.sample_unit(cfg.n_init, cfg.sampler, rng), "initial")
+        U0 = space.sample_unit(cfg.n_init - int(cfg.include_default), cfg.sampler, rng)
+        evaluate_sets(U0, "initial", extra=[space.defaults()] if cfg.include_default else [])
         data = dataset()
         rounds: list[dict[str, Any]] = []
         predicted: list[NDArray[np.float64]] = []
         if not data.feasible.any():
-            report = {
+            failed: dict[str, Any] = {
                 "status": "no_feasible_samples",
                 "message": f"all {len(P_list)} initial parameter sets were infeasible on layouts {K}; "
                 "widen the space or check the scenario",
                 "evaluations_run": new_runs,
                 "evaluations_stored": len(store.records),
             }
-            write_json_atomic(cfg.out_dir / "report.json", report)
-            return TuneResult(report, data, None, None, [], None, len(P_list))
+            write_json_atomic(cfg.out_dir / "report.json", failed)
+            return TuneResult(failed, data, None, None, [], None, len(P_list))
 
         def search(models: Models, data: Dataset) -> tuple[NDArray[np.float64], float, str]:
             starts = pick_starts(data.U, data.score, models.H, cfg.search, rng)
@@ -203,7 +231,7 @@ def tune(
             return res.u, res.f, "lp_search"
 
         n_initial = len(P_list)
-        models_initial = fit_models(data, cfg.kernel)
+        models_initial = fit_models(data, cfg.kernel, cfg.surrogate)
         models = models_initial
         u_star, f_star, how = search(models, data)
         predicted.append(u_star)
@@ -215,7 +243,7 @@ def tune(
             )
             rounds.append(_round_entry(r - 1, space, u_star, f_star, sim_star, feas_star, how, models, data))
             data = dataset()
-            models = fit_models(data, cfg.kernel)
+            models = fit_models(data, cfg.kernel, cfg.surrogate)
             u_star, f_star, how = search(models, data)
             predicted.append(u_star)
         (feas_star, sim_star), *_ = evaluate_sets(u_star[None, :], "final", first_predicted=True)
