@@ -1,0 +1,182 @@
+"""The distributed runtime over real Zenoh on loopback: separate processes, unique ports, no multicast."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from common import keys
+from common.bus import open_bus
+from common.config import load_scenario, to_json
+from common.messages import CarCommand, CarState, Decoder, ScenarioAnnouncement, encode
+
+pytestmark = pytest.mark.zenoh
+REPO = Path(__file__).resolve().parent.parent
+ROWS = ("image processing", "state transport", "QP solution", "command transport", "total loop",
+        "state age at solve")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def py(*args: str, **kw) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, **kw)
+
+
+def test_bus(port: int, name: str):
+    return open_bus(connect=[f"tcp/127.0.0.1:{port}"], listen=["tcp/127.0.0.1:0"], name=name)
+
+
+test_bus.__test__ = False  # a helper, not a test
+
+
+@pytest.mark.timeout(90)
+def test_two_cars_as_separate_processes_and_the_monitor_table(tmp_path):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    mon_json = tmp_path / "mon.json"
+    mon = py("-m", "services.monitor", "--duration", "25", "--interval", "100", "--connect", ep, "--listen",
+             "tcp/127.0.0.1:0", "--summary", str(mon_json), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    s_json = tmp_path / "s.json"
+    sim = py("-m", "services.sim", "--cars", "2", "--duration", "6", "--listen", ep, "--connect", ep,
+             "--summary", str(s_json), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out, err = sim.communicate(timeout=60)
+    assert sim.returncode == 0, err
+    mon.send_signal(signal.SIGINT)
+    mon_out, mon_err = mon.communicate(timeout=15)
+    s = json.loads(s_json.read_text())
+    assert not s["collided_any"]
+    for cid in ("car1", "car2"):
+        c = s["cars"][cid]
+        assert c["progress"] > 0.12, c  # ~6 s at 0.3-0.4 m/s on a 7.9 m lap
+        assert c["commands_applied"] > 300 and c["watchdog_trips"] == 0
+    for row in ROWS:
+        r = s["latency"][row]
+        assert 0.0 <= r["median_ms"] < 50.0 and r["median_ms"] <= r["p95_ms"] <= r["p99_ms"], (row, r)
+    # The loop closes well inside one 10 ms sim step: total loop at most a few ms.
+    assert s["latency"]["total loop"]["median_ms"] < 10.0
+    assert s["loop_rate_hz"] > 50.0
+    assert "total loop" in out and "state age at solve" in out
+    assert mon.returncode == 0, mon_err
+    m = json.loads(mon_json.read_text())
+    assert set(ROWS) <= set(m["latency"])
+    assert m["latency"]["total loop"]["n"] > 500
+    assert m["loop_rate_hz"] > 50.0
+
+
+@pytest.mark.timeout(90)
+def test_killed_controller_stops_its_car_and_a_restarted_one_rejoins(tmp_path):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    s_json = tmp_path / "s.json"
+    sim = py("-m", "services.sim", "--cars", "2", "--controllers", "external", "--duration", "14", "--listen", ep,
+             "--connect", ep, "--summary", str(s_json), "--quiet", stderr=subprocess.PIPE, text=True)
+    flags = ["--connect", ep, "--listen", "tcp/127.0.0.1:0"]
+    ctrls = {cid: py("-m", "services.controller", "--car", cid, *flags) for cid in ("car1", "car2")}
+    speeds: list[tuple[float, float]] = []  # (monotonic time, car1 speed)
+    alive: dict[str, bool] = {}
+    dec = Decoder(CarState)
+
+    def on_state(key: str, payload: bytes) -> None:
+        st = dec.decode(payload)
+        if st is not None and st.car_id == "car1":
+            speeds.append((time.monotonic(), st.v_mps))
+
+    def wait_for(pred, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if pred():
+                return True
+            time.sleep(0.01)
+        return False
+
+    try:
+        with test_bus(port, "test") as bus:
+            bus.subscribe(keys.car_state("car1"), on_state)
+            bus.watch_liveliness(keys.all_controller_liveliness(),
+                                 lambda k, up: alive.__setitem__(keys.parse_car_id(k), up))
+            assert wait_for(lambda: speeds and speeds[-1][1] > 0.2, 30), "car1 never got going"
+            assert alive.get("car1") is True
+            # Garbage on car1's command key: dropped and counted by the sim, the car keeps driving.
+            for _ in range(5):
+                bus.publish(keys.car_cmd("car1"), b"\xc1 not a command")
+            ctrls["car1"].send_signal(signal.SIGKILL)
+            t_kill = time.monotonic()
+            assert wait_for(lambda: alive.get("car1") is False, 3.0), "liveliness token did not disappear"
+            assert wait_for(lambda: speeds[-1][0] > t_kill and speeds[-1][1] == 0.0, 2.0)
+            t_stop = next(t for t, v in speeds if t > t_kill and v == 0.0)
+            # Watchdog 200 ms, plus a step and the state's trip to this process.
+            assert t_stop - t_kill < 0.2 + 0.15, t_stop - t_kill
+            ctrls["car1"] = py("-m", "services.controller", "--car", "car1", *flags)
+            t_restart = time.monotonic()
+            assert wait_for(lambda: speeds[-1][0] > t_restart and speeds[-1][1] > 0.2, 20), "car1 did not rejoin"
+        _, err = sim.communicate(timeout=40)
+        assert sim.returncode == 0, err
+    finally:
+        for p in [sim, *ctrls.values()]:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+    s = json.loads(s_json.read_text())
+    assert not s["collided_any"]
+    assert s["cars"]["car1"]["watchdog_trips"] >= 1 and s["cars"]["car2"]["watchdog_trips"] == 0
+    assert s["dropped_messages"] >= 5
+
+
+@pytest.mark.timeout(60)
+def test_controller_publishes_stop_when_the_state_stream_stops():
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    sc = load_scenario("lab")
+    cmds: list[tuple[float, CarCommand]] = []
+    dec = Decoder(CarCommand)
+    with open_bus(listen=[ep], connect=[ep], name="fake-sim") as bus:
+        bus.subscribe(keys.car_cmd("car1"), lambda k, p: (m := dec.decode(p)) and cmds.append((time.monotonic(), m)))
+        ctrl = py("-m", "services.controller", "--car", "car1", "--stale-ms", "100", "--connect", ep, "--listen",
+                  "tcp/127.0.0.1:0")
+        try:
+            stop = threading.Event()
+
+            def announce() -> None:
+                while not stop.wait(0.1):
+                    bus.publish(keys.world_scenario(), encode(ScenarioAnnouncement(
+                        scenario_json=to_json(sc), t_published_ns=time.time_ns())))
+
+            threading.Thread(target=announce, daemon=True).start()
+            seq = 0
+            x = 0.0
+            t_end = time.monotonic() + 20
+            # Publish states until the controller has answered 50 of them, then go silent.
+            while time.monotonic() < t_end and sum(c.status == "solved" for _, c in cmds) < 50:
+                seq += 1
+                x += 0.004
+                now = time.time_ns()
+                bus.publish(keys.car_state("car1"), encode(CarState(
+                    car_id="car1", seq=seq, x_m=x, y_m=0.0, theta_rad=0.0, v_mps=0.4, omega_radps=0.0,
+                    t_acquired_ns=now, t_processed_ns=now, source="sim")))
+                time.sleep(0.01)
+            assert sum(c.status == "solved" for _, c in cmds) >= 50
+            t_silent = time.monotonic()
+            time.sleep(0.6)
+            stop.set()
+            after = [(t, c) for t, c in cmds if t > t_silent]
+            stops = [(t, c) for t, c in after if c.status == "stale_stop"]
+            assert stops and all(c.stop and c.v_mps == 0.0 for _, c in stops)
+            assert not any(c.status == "solved" for _, c in after)
+            assert stops[0][0] - t_silent < 0.1 + 0.1  # stale threshold + tick and transport
+        finally:
+            ctrl.send_signal(signal.SIGINT)
+            assert ctrl.wait(10) == 0
