@@ -13,7 +13,7 @@ from services.tuner.evaluator import SampleOutcome, SyntheticEvaluator
 from services.tuner.runner import TuneInterrupted, make_executor
 from services.tuner.space import builtin_space
 from services.tuner.store import StoreError
-from services.tuner.tune import TuneConfig, tune
+from services.tuner.tune import Dataset, TuneConfig, surrogate_targets, tune
 
 SPACE = builtin_space()
 
@@ -162,3 +162,17 @@ def test_process_pool_matches_inline(tmp_path: Path) -> None:
         pooled = tune(SPACE, ev, dataclasses.replace(cfg, out_dir=tmp_path / "b"), h)
     assert pooled.tuned == inline.tuned
     assert pooled.report["comparison"] == inline.report["comparison"]
+
+
+def test_surrogate_targets_modes() -> None:
+    U = np.array([[0.0, 0.0], [0.5, 0.0], [0.9, 0.9], [-0.5, 0.2]])
+    data = Dataset(U, [{}] * 4, np.array([10.0, 5.0, -90.0, 7.0]), np.array([True, True, False, True]))
+    Uf, yf = surrogate_targets(data, "floor")
+    np.testing.assert_array_equal(Uf, U)
+    np.testing.assert_array_equal(yf, [10.0, 5.0, 5.0, 7.0])  # infeasible at the worst feasible score
+    Uf, yf = surrogate_targets(data, "feasible")
+    np.testing.assert_array_equal(yf, [10.0, 5.0, 7.0])
+    assert Uf.shape == (3, 2)
+    np.testing.assert_array_equal(surrogate_targets(data, "all")[1], data.score)
+    with pytest.raises(ValueError, match="surrogate must be floor, feasible or all"):
+        _cfg(Path("."), surrogate="nope")

@@ -15,7 +15,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from common.config import CarConfig, Scenario, replace
+from common.config import CarConfig, Scenario, load_scenario, replace
 from common.geometry import Circle, Track, build_track, place_obstacles, random_obstacle_layout
 from common.models import PlantParams, PlantState, bicycle_step
 from services.controller.core import ControlResult, Neighbour, Observation, SafetyController
@@ -149,3 +149,36 @@ def _record(tr: dict[str, list[float]], t: float, pose: tuple[float, float, floa
     tr["h_min"].append(res.h_min)
     tr["slack"].append(res.slack)
     tr["status"].append(STATUS_CODES[res.status])
+
+
+def evaluate(
+    scenario: str,
+    params: dict[str, float],
+    layout_seed: int,
+    duration_s: float | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """One tuner sample: the scenario with controller ``params`` on obstacle layout ``layout_seed``.
+
+    Layout 0 is the scenario's own obstacles; any other seed is a random layout with as many obstacles
+    (see :func:`with_random_obstacles`). Feasible means every car completed its laps with no collision
+    and no failed QP; the score is the thesis' S averaged over cars. Returns
+    {feasible, score, metrics}.
+    """
+    sets = [f"{k}={v}" for k, v in (overrides or {}).items()]
+    sc = load_scenario(scenario, sets)
+    if layout_seed != 0:
+        sc = with_random_obstacles(sc, max(len(sc.obstacles), 1), layout_seed)
+    sc = replace(sc, controller=dict(params))
+    res = simulate(sc, duration_s=duration_s)
+    cars = list(res.summary["cars"].values())
+    feasible = all(c["completed"] and not c["collided"] and c["qp_infeasible_steps"] == 0 for c in cars)
+    metrics = {
+        "progress": float(np.mean([c["progress"] for c in cars])),
+        "collided": float(any(c["collided"] for c in cars)),
+        "trapped": float(any(c["trapped"] for c in cars)),
+        "mean_abs_cte_m": float(np.mean([c["mean_abs_cte_m"] for c in cars])),
+        "mean_speed_mps": float(np.mean([c["mean_speed_mps"] for c in cars])),
+        "min_clearance_obstacles_m": float(min((c["min_clearance_obstacles_m"] or 1.0) for c in cars)),
+    }
+    return {"feasible": feasible, "score": float(np.mean([c["score"] for c in cars])), "metrics": metrics}

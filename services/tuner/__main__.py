@@ -53,13 +53,13 @@ class CliConfig:
 def _parse_override(text: str) -> tuple[str, float | int | str | bool]:
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
-        raise argparse.ArgumentTypeError(f"--override {text!r}: expected KEY=VALUE")
+        raise argparse.ArgumentTypeError(f"--set {text!r}: expected KEY=VALUE")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()  # bare words are strings
     if not isinstance(value, int | float | str | bool):
-        raise argparse.ArgumentTypeError(f"--override {text!r}: value must be a number, bool or string")
+        raise argparse.ArgumentTypeError(f"--set {text!r}: value must be a number, bool or string")
     return key.strip(), value
 
 
@@ -101,8 +101,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--holdout-layouts", type=int, default=3, help=f"held-out layouts: seeds {HOLDOUT_SEED_BASE}.."
     )
     p.add_argument("--seed", type=int, default=0, help="sampling seed")
-    p.add_argument("--duration-s", type=float, default=60.0, help="simulated time per run (s)")
-    p.add_argument("--override", type=_parse_override, action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--duration-s", type=float, help="simulated time per run (s; default: the simulator's)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        type=_parse_override,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scenario override passed to the simulator, e.g. sim.dt_s=0.005 (repeatable)",
+    )
     p.add_argument(
         "--executor",
         default="process",
@@ -154,7 +162,7 @@ def parse_args(argv: Sequence[str] | None = None) -> CliConfig:
     return CliConfig(
         space=space,
         tune=cfg,
-        eval_spec=EvalSpec(a.scenario, tuple(a.override), a.duration_s),
+        eval_spec=EvalSpec(a.scenario, tuple(a.overrides), a.duration_s),
         synthetic=a.synthetic,
         synthetic_delay_s=a.synthetic_delay_s,
         executor=a.executor,

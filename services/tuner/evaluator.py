@@ -42,11 +42,12 @@ Evaluator = Callable[[dict[str, float], int], SampleOutcome]
 
 @dataclass(frozen=True)
 class EvalSpec:
-    """What to simulate for one sample: scenario name or path, config overrides, run length (s)."""
+    """What to simulate for one sample: scenario name or path, config overrides (dotted key, value), run
+    length in s (None: the simulator's own default for the scenario)."""
 
     scenario: str
     overrides: tuple[tuple[str, float | int | str | bool], ...] = ()
-    duration_s: float = 60.0
+    duration_s: float | None = None
 
 
 class SimulatorUnavailable(NotImplementedError):
