@@ -78,6 +78,9 @@ class CarCommand(_Message, frozen=True, tag=True, kw_only=True):
     ``status``: why, e.g. "solved", "infeasible_stop", "stale_stop".
     Stamps: the state's acquisition/processing (copied from CarState), then controller receipt,
     QP solve start/end and publication.
+    Diagnostics (optional, for visualisation): the nominal input the QP started from, the smallest
+    barrier value ``h_min`` (m^2; None without barrier rows), the CLF slack and the centres (x, y) in
+    metres of the circles whose barrier rows are active.
     """
 
     SCHEMA_VERSION: ClassVar[int] = 1
@@ -95,6 +98,11 @@ class CarCommand(_Message, frozen=True, tag=True, kw_only=True):
     t_solve_start_ns: StampNs
     t_solve_end_ns: StampNs
     t_published_ns: StampNs
+    v_nom_mps: Finite = 0.0
+    omega_nom_radps: Finite = 0.0
+    h_min: Finite | None = None
+    slack: Finite = 0.0
+    active_xy: tuple[tuple[Finite, Finite], ...] = ()
     schema_version: int = SCHEMA_VERSION
 
 

@@ -51,8 +51,10 @@ def test_two_cars_as_separate_processes_and_the_monitor_table(tmp_path):
     mon = py("-m", "services.monitor", "--duration", "25", "--interval", "100", "--connect", ep, "--listen",
              "tcp/127.0.0.1:0", "--summary", str(mon_json), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     s_json = tmp_path / "s.json"
+    rrd = tmp_path / "run.rrd"
     sim = py("-m", "services.sim", "--cars", "2", "--duration", "6", "--listen", ep, "--connect", ep,
-             "--summary", str(s_json), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             "--summary", str(s_json), "--rerun", f"save:{rrd}", stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+             text=True)
     out, err = sim.communicate(timeout=60)
     assert sim.returncode == 0, err
     mon.send_signal(signal.SIGINT)
@@ -75,6 +77,15 @@ def test_two_cars_as_separate_processes_and_the_monitor_table(tmp_path):
     assert set(ROWS) <= set(m["latency"])
     assert m["latency"]["total loop"]["n"] > 500
     assert m["loop_rate_hz"] > 50.0
+    # The Rerun recording reads back with the world and both cars' entities and time series.
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(rrd)
+    paths = {ch.entity_path for ch in reader.stream()}
+    for p in ("/world/track/left", "/world/obstacles", "/world/cars/car1/body", "/world/cars/car2/trail",
+              "/plots/v/car1/safe", "/plots/v/car2/nominal", "/plots/h_min/car1"):
+        assert p in paths, (p, sorted(paths))
+    assert [r.application_id for r in reader.recordings()] == ["up2speed"]
 
 
 @pytest.mark.timeout(90)

@@ -261,6 +261,11 @@ class SafetyController:
         Infinite bounds are +-1e30. For tests and the solver baseline; not used in the step."""
         return self._P_dense.copy(), self._q.copy(), self._A.copy(), self._l.copy(), self._u.copy()
 
+    def active_circles(self, res: ControlResult) -> tuple[tuple[float, float], ...]:
+        """Centres (x, y) of the circles whose barrier rows are active in ``res`` (the last step)."""
+        idx = np.flatnonzero(res.active)
+        return tuple((float(self._ox[i]), float(self._oy[i])) for i in idx)
+
     def reset(self, v_mps: float = 0.0) -> None:
         """Forget the projection hint and the integrated speed (e.g. after a teleport)."""
         self.mem = _Memory(v_prev=v_mps)

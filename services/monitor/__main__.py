@@ -77,7 +77,7 @@ def main(args: argparse.Namespace) -> int:
     if args.rerun.enabled:
         from common.viz import Viz
 
-        viz = Viz.from_target(args.rerun, recording_name="monitor")
+        viz = Viz.from_target(args.rerun)
     mon = Monitor(viz)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -123,7 +123,7 @@ def run_realtime(cfg: InProcessConfig, args: argparse.Namespace) -> int:
     if args.rerun.enabled:
         from common.viz import Viz
 
-        viz = Viz.from_target(args.rerun, recording_name=f"sim {sc.name}")
+        viz = Viz.from_target(args.rerun)
     procs: list[subprocess.Popen] = []
     stop = threading.Event()
     old = signal.signal(signal.SIGTERM, lambda *_: stop.set())

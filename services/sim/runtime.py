@@ -55,17 +55,21 @@ class _Car:
     heading_est: float | None = None
     commands_applied: int = 0
     stop_commands: int = 0
+    viz_last: tuple[CarCommand, TimingRecord] | None = None
 
 
 class SimNode:
     """All simulated cars of a scenario, attached to a bus. Drive it with :meth:`step` (tests, with a
     ManualClock) or :meth:`run` (real time)."""
 
-    def __init__(self, bus: Bus, scenario: Scenario, clock: Clock | None = None, viz: Any = None) -> None:
+    def __init__(self, bus: Bus, scenario: Scenario, clock: Clock | None = None, viz: Any = None,
+                 viz_hz: float = 20.0) -> None:
         self.bus = bus
         self.scenario = scenario
         self.clock: Clock = clock or WallClock()
         self.viz = viz
+        self.viz_hz = viz_hz
+        self._next_viz_t = 0.0
         sim = scenario.sim
         self.track = build_track(scenario.track)
         self.obstacles = place_obstacles(self.track, scenario.obstacles)
@@ -213,6 +217,8 @@ class SimNode:
         rec = TimingRecord.from_command(cmd, t_cmd_received_ns=t_recv, t_cmd_applied_ns=max(t_applied_wall, t_recv))
         self.latency.add(rec)
         self.bus.publish(keys.car_timing(car.id), encode(rec))
+        if self.viz is not None:
+            car.viz_last = (cmd, rec)  # logged, decimated, by _log_viz
 
     def _advance(self, car: _Car, t0: int, t1: int, wd_ns: int) -> None:
         """Integrate one car's plant from plant time t0 to t1 (ns) under its current command + watchdog."""
@@ -273,13 +279,29 @@ class SimNode:
                 self.bus.publish(keys.car_state(car.id), encode(st))
 
     def _log_viz(self) -> None:
+        """Log cars and their newest command at ``viz_hz`` (logging costs ~0.5 ms per car; every step
+        would steal time from the control loop in this process)."""
+        if self.t_s + 1e-9 < self._next_viz_t:
+            return
+        self._next_viz_t = self.t_s + 1.0 / self.viz_hz
         body = self.scenario.vehicle.body_radius_m
         colors = {c.id: c.color for c in self.scenario.cars}
         l = self.scenario.controller.lookahead_m
+        t = self.t_s
         for car in self.cars.values():
             s = car.state
             la = (s.x_m + l * math.cos(s.theta_rad), s.y_m + l * math.sin(s.theta_rad))
-            self.viz.log_car(self.t_s, car.id, s.x_m, s.y_m, s.theta_rad, body, la, colors[car.id])
+            self.viz.log_car(t, car.id, s.x_m, s.y_m, s.theta_rad, body, la, colors[car.id])
+            if car.viz_last is None:
+                continue
+            cmd, rec = car.viz_last
+            car.viz_last = None
+            self.viz.log_control(t, car.id, cmd.v_mps, cmd.v_nom_mps, cmd.omega_radps, cmd.omega_nom_radps,
+                                 cmd.h_min if cmd.h_min is not None else float("nan"), cmd.slack, cmd.status,
+                                 np.array(cmd.active_xy, dtype=float).reshape(-1, 2))
+            self.viz.log_latency(t, f"{car.id} total loop", (rec.t_cmd_applied_ns - rec.t_state_acquired_ns) / 1e6)
+            self.viz.log_latency(t, f"{car.id} state age", (rec.t_solve_start_ns - rec.t_state_acquired_ns) / 1e6)
+            self.viz.log_latency(t, f"{car.id} QP solution", (rec.t_solve_end_ns - rec.t_solve_start_ns) / 1e6)
 
     # --------------------------------------------------------------------------------------------- run
     def done(self) -> bool:

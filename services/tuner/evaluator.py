@@ -7,6 +7,8 @@ in a worker process or on a Dask worker). ``SimEvaluator`` wraps the real simula
 
 from __future__ import annotations
 
+import importlib
+
 import dataclasses
 import math
 import time
@@ -56,7 +58,9 @@ class SimulatorUnavailable(NotImplementedError):
 
 def _sim_evaluate() -> Callable[..., Any]:
     try:
-        from services.sim import core  # imported lazily: the simulator is optional for the tuner
+        # Imported lazily (the simulator is optional for the tuner), through sys.modules so that
+        # tests can substitute it.
+        core = importlib.import_module("services.sim.core")
     except ModuleNotFoundError as e:
         if e.name not in ("services.sim.core", "services.sim"):
             raise
