@@ -55,7 +55,7 @@ def state_to_command(n: int = 2000) -> dict:
     sent: dict[int, int] = {}
     lat_ms: list[float] = []
     dec = Decoder(CarCommand)
-    with open_bus(listen=[ep], connect=[ep], name="bench") as bus:
+    with open_bus(listen=[ep], connect=[ep], name="bench", express=True) as bus:
         def on_cmd(key: str, payload: bytes) -> None:
             t = time.time_ns()
             c = dec.decode(payload)
@@ -67,7 +67,7 @@ def state_to_command(n: int = 2000) -> dict:
                                  "--listen", "tcp/127.0.0.1:0"], cwd=REPO, env=env())
         try:
             ann = encode(ScenarioAnnouncement(scenario_json=to_json(sc), t_published_ns=time.time_ns()))
-            x0, y0, th = 0.2, 0.0, 0.0
+            x0, y0, th = 0.0, 0.0, 0.0
             for _ in range(100):  # let it connect and learn the scenario
                 bus.publish(keys.world_scenario(), ann)
                 time.sleep(0.05)
@@ -75,7 +75,7 @@ def state_to_command(n: int = 2000) -> dict:
             for k in range(1, n + 1):
                 now = time.time_ns()
                 sent[k] = now
-                x = x0 + 0.004 * (k % 200)
+                x = x0 + 0.004 * (k % 100)  # 0.2-0.6 m along the first straight, clear of obstacles
                 bus.publish(keys.car_state("car1"), encode(CarState(
                     car_id="car1", seq=k, x_m=x, y_m=y0, theta_rad=th, v_mps=0.4, omega_radps=0.0,
                     t_acquired_ns=now, t_processed_ns=now, source="sim")))

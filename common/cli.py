@@ -96,8 +96,10 @@ def add_bus_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def bus_from_args(args: argparse.Namespace, *, name: str = "zenoh") -> Bus:
-    """Open the Zenoh bus the flags of ``add_bus_args`` describe; a failure raises UserError."""
+def bus_from_args(args: argparse.Namespace, *, name: str = "zenoh", express: bool = False) -> Bus:
+    """Open the Zenoh bus the flags of ``add_bus_args`` describe; a failure raises UserError.
+    ``express=True`` sends each sample at once instead of batching (lowest latency, for control loops
+    with one sample per car per cycle; see ZenohBus)."""
     try:
         return open_bus(
             mode=args.zenoh_mode,
@@ -105,6 +107,7 @@ def bus_from_args(args: argparse.Namespace, *, name: str = "zenoh") -> Bus:
             listen=args.listen,
             config_file=args.zenoh_config,
             name=name,
+            express=express,
         )
     except BusConfigError as e:
         raise UserError(

@@ -29,7 +29,7 @@ _CAR = f"{PREFIX}/car"
 _WORLD = f"{PREFIX}/world"
 
 # Last chunk of each per-car key; parse_car_id accepts only these.
-_CAR_TOPICS = ("state", "cmd", "timing", "status", "controller")
+_CAR_TOPICS = ("state", "cmd", "timing", "status", "controller", "truth", "actuation")
 
 
 def validate_car_id(car_id: str) -> str:
@@ -71,6 +71,17 @@ def car_status(car_id: str) -> str:
     return f"{_CAR}/{validate_car_id(car_id)}/status"
 
 
+def car_truth(car_id: str) -> str:
+    """Key of one car's true pose (CarState) from the simulator, for a synthetic camera; controllers do
+    not subscribe to it."""
+    return f"{_CAR}/{validate_car_id(car_id)}/truth"
+
+
+def car_actuation(car_id: str) -> str:
+    """Key of one car's ActuatorOutput stream (what the car's actuators are doing)."""
+    return f"{_CAR}/{validate_car_id(car_id)}/actuation"
+
+
 def controller_liveliness(car_id: str) -> str:
     """Liveliness token key held by the controller of ``car_id`` while it runs."""
     return f"{_CAR}/{validate_car_id(car_id)}/controller"
@@ -104,6 +115,16 @@ def all_car_timings() -> str:
 def all_car_statuses() -> str:
     """Pattern matching every car's controller-status key."""
     return f"{_CAR}/*/status"
+
+
+def all_car_truths() -> str:
+    """Pattern matching every car's true-pose key."""
+    return f"{_CAR}/*/truth"
+
+
+def all_car_actuations() -> str:
+    """Pattern matching every car's actuation key."""
+    return f"{_CAR}/*/actuation"
 
 
 def all_controller_liveliness() -> str:

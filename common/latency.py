@@ -16,7 +16,8 @@ from common.messages import TimingRecord
 
 #: (row name, start stamp, end stamp) of each row; a row is skipped for records missing either stamp.
 ROWS: tuple[tuple[str, str, str], ...] = (
-    ("image processing", "t_state_acquired_ns", "t_state_processed_ns"),
+    ("image acquisition", "t_state_acquired_ns", "t_state_frame_ns"),
+    ("image processing", "t_state_frame_ns", "t_state_processed_ns"),
     ("state transport", "t_state_processed_ns", "t_received_ns"),
     ("QP solution", "t_solve_start_ns", "t_solve_end_ns"),
     ("command transport", "t_published_ns", "t_cmd_received_ns"),
@@ -25,7 +26,7 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("state age at solve", "t_state_acquired_ns", "t_solve_start_ns"),
 )
 #: What each row means for the thesis' Table 7.1 (our rows are finer-grained).
-THESIS_MS = {"image processing": 27.39, "state transport": 28.29, "QP solution": 7.49, "BLE communication": 4.34,
+THESIS_MS = {"image acquisition": 6.76, "image processing": 27.39, "state transport": 28.29, "QP solution": 7.49, "BLE communication": 4.34,
              "total loop": 40.0, "state age at solve": 62.44}
 
 
@@ -42,6 +43,8 @@ class LatencyTable:
     def add(self, rec: TimingRecord) -> None:
         for name, a, b in ROWS:
             ta, tb = getattr(rec, a), getattr(rec, b)
+            if name == "image processing" and ta is None:
+                ta = rec.t_state_acquired_ns  # no separate frame stamp: acquisition -> estimate ready
             if ta is not None and tb is not None:
                 self.samples_ms[name].append((tb - ta) / 1e6)
         cid = rec.car_id

@@ -67,6 +67,7 @@ class CarState(_Message, frozen=True, tag=True, kw_only=True):
     t_acquired_ns: StampNs
     t_processed_ns: StampNs
     source: Literal["sim", "camera"]
+    t_frame_ready_ns: StampNs | None = None  # camera: frame in memory (acquisition done, processing starts)
     schema_version: int = SCHEMA_VERSION
 
 
@@ -103,6 +104,7 @@ class CarCommand(_Message, frozen=True, tag=True, kw_only=True):
     h_min: Finite | None = None
     slack: Finite = 0.0
     active_xy: tuple[tuple[Finite, Finite], ...] = ()
+    t_state_frame_ns: StampNs | None = None  # copied from CarState.t_frame_ready_ns
     schema_version: int = SCHEMA_VERSION
 
 
@@ -126,6 +128,7 @@ class TimingRecord(_Message, frozen=True, tag=True, kw_only=True):
     t_cmd_received_ns: StampNs
     t_cmd_applied_ns: StampNs
     t_ble_write_ns: StampNs | None = None
+    t_state_frame_ns: StampNs | None = None
     schema_version: int = SCHEMA_VERSION
 
     @classmethod
@@ -151,7 +154,28 @@ class TimingRecord(_Message, frozen=True, tag=True, kw_only=True):
             t_cmd_received_ns=t_cmd_received_ns,
             t_cmd_applied_ns=t_cmd_applied_ns,
             t_ble_write_ns=t_ble_write_ns,
+            t_state_frame_ns=cmd.t_state_frame_ns,
         )
+
+
+class ActuatorOutput(_Message, frozen=True, tag=True, kw_only=True):
+    """What a car's actuators are doing, reported by the actuator side (the BLE bridge, whose dry run
+    decodes the firmware core's outputs) so a simulator can move the car accordingly.
+
+    ``v_mps``/``delta_rad``: speed and steering the car applies (after the firmware's mapping, clamping
+    and servo quantization); ``stop``: braking (stop command or watchdog); ``watchdog``: the car-side
+    watchdog tripped. ``cmd_seq``: the command applied (0 if none yet).
+    """
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+    car_id: CarId
+    cmd_seq: Count
+    v_mps: Finite
+    delta_rad: Finite
+    stop: bool
+    watchdog: bool
+    t_applied_ns: StampNs
+    schema_version: int = SCHEMA_VERSION
 
 
 class ScenarioAnnouncement(_Message, frozen=True, tag=True, kw_only=True):
@@ -182,6 +206,7 @@ MESSAGE_TYPES: tuple[type[_Message], ...] = (
     CarState,
     CarCommand,
     TimingRecord,
+    ActuatorOutput,
     ScenarioAnnouncement,
     ControllerStatus,
 )

@@ -19,6 +19,7 @@ from common.messages import (
     MESSAGE_TYPES,
     CarCommand,
     CarState,
+    ActuatorOutput,
     ControllerStatus,
     Decoder,
     ScenarioAnnouncement,
@@ -49,6 +50,7 @@ car_states = st.builds(
     t_acquired_ns=stamps,
     t_processed_ns=stamps,
     source=st.sampled_from(["sim", "camera"]),
+    t_frame_ready_ns=st.none() | stamps,
 )
 car_commands = st.builds(
     CarCommand,
@@ -66,6 +68,12 @@ car_commands = st.builds(
     t_solve_start_ns=stamps,
     t_solve_end_ns=stamps,
     t_published_ns=stamps,
+    v_nom_mps=finite,
+    omega_nom_radps=finite,
+    h_min=st.none() | finite,
+    slack=finite,
+    active_xy=st.lists(st.tuples(finite, finite), max_size=4).map(tuple),
+    t_state_frame_ns=st.none() | stamps,
 )
 timing_records = st.builds(
     TimingRecord,
@@ -81,6 +89,17 @@ timing_records = st.builds(
     t_cmd_received_ns=stamps,
     t_cmd_applied_ns=stamps,
     t_ble_write_ns=st.none() | stamps,
+    t_state_frame_ns=st.none() | stamps,
+)
+actuator_outputs = st.builds(
+    ActuatorOutput,
+    car_id=car_ids,
+    cmd_seq=counts,
+    v_mps=finite,
+    delta_rad=finite,
+    stop=st.booleans(),
+    watchdog=st.booleans(),
+    t_applied_ns=stamps,
 )
 scenario_announcements = st.builds(
     ScenarioAnnouncement, scenario_json=st.binary(max_size=2000), t_published_ns=stamps
@@ -162,6 +181,12 @@ def test_car_command_round_trip(msg: CarCommand) -> None:
 @settings(max_examples=60, deadline=None)
 @given(timing_records)
 def test_timing_record_round_trip(msg: TimingRecord) -> None:
+    _round_trip(msg)
+
+
+@settings(max_examples=60, deadline=None)
+@given(actuator_outputs)
+def test_actuator_output_round_trip(msg: ActuatorOutput) -> None:
     _round_trip(msg)
 
 

@@ -47,7 +47,7 @@ def config_from_args(args: argparse.Namespace) -> ControllerServiceConfig:
 def main(cfg: ControllerServiceConfig, args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with bus_from_args(args, name=f"controller-{cfg.car_id}") as bus:
+    with bus_from_args(args, name=f"controller-{cfg.car_id}", express=True) as bus:
         try:
             node = run_controller(bus, cfg, stop)
         except KeyboardInterrupt:

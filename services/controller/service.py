@@ -179,7 +179,7 @@ class ControllerNode:
             t_state_processed_ns=st.t_processed_ns, t_received_ns=t_recv, t_solve_start_ns=t0, t_solve_end_ns=t1,
             t_published_ns=t_pub, v_nom_mps=res.v_nom_mps, omega_nom_radps=res.omega_nom_radps,
             h_min=res.h_min if math.isfinite(res.h_min) else None, slack=res.slack,
-            active_xy=self.ctrl.active_circles(res),
+            active_xy=self.ctrl.active_circles(res), t_state_frame_ns=st.t_frame_ready_ns,
         )
         self.bus.publish(keys.car_cmd(cfg.car_id), encode(cmd))
         self._sent.append(SentCommand(t_pub + lat_ns, res.v_mps, res.omega_radps))
