@@ -58,7 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="spawned controllers compensate delay (default on)")
     rt.add_argument("--wait-controllers-s", type=float, default=20.0,
                     help="how long to wait for every car's controller to appear (default 20 s)")
-    rt.add_argument("--log-dir", type=Path, default=None, help="write spawned controllers' logs here")
+    rt.add_argument("--log-dir", type=Path, default=None, help="write spawned processes' logs here")
+    rt.add_argument("--perception", choices=["off", "sim"], default="off",
+                    help="sim: publish true poses and close the loop through the synthetic camera "
+                         "(spawns python -m services.perception run --source sim)")
+    rt.add_argument("--actuator", choices=["direct", "dry-run"], default="direct",
+                    help="dry-run: drive each car through the BLE bridge and the firmware core "
+                         "(spawns python -m services.actuator_ble --car ID --dry-run per car)")
     add_bus_args(p)
     add_rerun_args(p)
     return p

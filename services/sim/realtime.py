@@ -39,19 +39,21 @@ def child_bus_flags(args: argparse.Namespace) -> list[str]:
     return flags
 
 
-def spawn_controllers(car_ids: list[str], args: argparse.Namespace, cmd_latency_ms: float) -> list[subprocess.Popen]:
-    procs = []
+def spawn(module_args: list[str], log_name: str, args: argparse.Namespace) -> subprocess.Popen:
+    """Start ``python -m <module_args> <bus flags>`` with this checkout on the path."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    for cid in car_ids:
-        cmd = [sys.executable, "-m", "services.controller", "--car", cid, "--cmd-latency-ms", f"{cmd_latency_ms:.3f}",
-               "--predict" if args.predict else "--no-predict", *child_bus_flags(args)]
-        out: Any = subprocess.DEVNULL
-        if args.log_dir:
-            args.log_dir.mkdir(parents=True, exist_ok=True)
-            out = open(args.log_dir / f"controller-{cid}.log", "w")  # noqa: SIM115 (closed with the process)
-        procs.append(subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT if args.log_dir else None, env=env))
-    return procs
+    out: Any = subprocess.DEVNULL
+    if args.log_dir:
+        args.log_dir.mkdir(parents=True, exist_ok=True)
+        out = open(args.log_dir / f"{log_name}.log", "w")  # noqa: SIM115 (closed with the process)
+    return subprocess.Popen([sys.executable, "-m", *module_args, *child_bus_flags(args)], stdout=out,
+                            stderr=subprocess.STDOUT if args.log_dir else None, env=env)
+
+
+def spawn_controllers(car_ids: list[str], args: argparse.Namespace, cmd_latency_ms: float) -> list[subprocess.Popen]:
+    return [spawn(["services.controller", "--car", cid, "--cmd-latency-ms", f"{cmd_latency_ms:.3f}",
+                   "--predict" if args.predict else "--no-predict"], f"controller-{cid}", args) for cid in car_ids]
 
 
 def stop_processes(procs: list[subprocess.Popen], timeout_s: float = 5.0) -> None:
@@ -129,10 +131,16 @@ def run_realtime(cfg: InProcessConfig, args: argparse.Namespace) -> int:
     old = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         with bus_from_args(args, name="sim") as bus:
-            node = SimNode(bus, sc, viz=viz)
+            node = SimNode(bus, sc, viz=viz, states="truth" if args.perception == "sim" else "sim",
+                           actuation="actuator" if args.actuator == "dry-run" else "direct")
             node.start()
+            if args.perception == "sim":
+                procs.append(spawn(["services.perception", "run", "--source", "sim"], "perception", args))
+            if args.actuator == "dry-run":
+                procs += [spawn(["services.actuator_ble", "--car", cid, "--dry-run"], f"actuator-{cid}", args)
+                          for cid in car_ids]
             if args.controllers == "spawn":
-                procs = spawn_controllers(car_ids, args, sc.sim.cmd_latency_ms)
+                procs += spawn_controllers(car_ids, args, sc.sim.cmd_latency_ms)
             announcer = threading.Thread(target=_announce_until, args=(node, stop), daemon=True)
             announcer.start()
             if not cfg.quiet:

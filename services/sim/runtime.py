@@ -28,7 +28,15 @@ from common.bus import Bus, Subscription
 from common.config import Scenario, to_json
 from common.geometry import build_track, place_obstacles
 from common.latency import LatencyTable
-from common.messages import CarCommand, CarState, Decoder, ScenarioAnnouncement, TimingRecord, encode
+from common.messages import (
+    ActuatorOutput,
+    CarCommand,
+    CarState,
+    Decoder,
+    ScenarioAnnouncement,
+    TimingRecord,
+    encode,
+)
 from common.models import PlantParams, PlantState, bicycle_step
 from common.timing import Clock, WallClock
 from services.sim.metrics import CarMetrics, MetricParams
@@ -56,6 +64,7 @@ class _Car:
     commands_applied: int = 0
     stop_commands: int = 0
     viz_last: tuple[CarCommand, TimingRecord] | None = None
+    watchdog_trips_actuator: int = 0
 
 
 class SimNode:
@@ -63,7 +72,15 @@ class SimNode:
     ManualClock) or :meth:`run` (real time)."""
 
     def __init__(self, bus: Bus, scenario: Scenario, clock: Clock | None = None, viz: Any = None,
-                 viz_hz: float = 20.0) -> None:
+                 viz_hz: float = 20.0, states: str = "sim", actuation: str = "direct") -> None:
+        """``states``: "sim" publishes each car's (effect-laden) state on car/<id>/state; "truth" publishes
+        the true pose on car/<id>/truth for a synthetic camera (the perception service then publishes
+        the states). ``actuation``: "direct" applies CarCommands; "actuator" applies the ActuatorOutputs
+        of the BLE bridge's dry run (car/<id>/actuation) and takes the timing records it publishes."""
+        if states not in ("sim", "truth") or actuation not in ("direct", "actuator"):
+            raise ValueError(f"states={states!r} (sim|truth), actuation={actuation!r} (direct|actuator)")
+        self.states_mode = states
+        self.actuation = actuation
         self.bus = bus
         self.scenario = scenario
         self.clock: Clock = clock or WallClock()
@@ -80,6 +97,8 @@ class SimNode:
         self.latency = LatencyTable()
         self._lock = threading.Lock()
         self._dec = Decoder(CarCommand, name="sim commands", logger=log)
+        self._out_dec = Decoder(ActuatorOutput, name="sim actuator outputs", logger=log)
+        self._timing_dec = Decoder(TimingRecord, name="sim timing", logger=log)
         self._scenario_payload = to_json(scenario)
         self.t_s = 0.0
         self.steps = 0
@@ -105,6 +124,9 @@ class SimNode:
     # --------------------------------------------------------------------------------------- lifecycle
     def start(self) -> None:
         self._subs.append(self.bus.subscribe(keys.all_car_cmds(), self._on_cmd))
+        if self.actuation == "actuator":
+            self._subs.append(self.bus.subscribe(keys.all_car_actuations(), self._on_output))
+            self._subs.append(self.bus.subscribe(keys.all_car_timings(), self._on_timing))
         self.announce()
         if self.viz is not None:
             self.viz.log_world(self.track.left, self.track.right, self.track.xy,
@@ -118,7 +140,7 @@ class SimNode:
 
     @property
     def dropped(self) -> int:
-        return self._dec.dropped_total + self.mismatched_ids
+        return self._dec.dropped_total + self._out_dec.dropped_total + self._timing_dec.dropped_total + self.mismatched_ids
 
     def announce(self) -> None:
         now = self.clock.now_ns()
@@ -141,6 +163,12 @@ class SimNode:
             with self._lock:
                 self.mismatched_ids += 1
             return
+        if self.actuation == "actuator":
+            # The actuator applies commands; here they only feed the metrics (|dv|, QP failures, times).
+            with self._lock:
+                car.metrics.command(cmd.v_mps if not cmd.stop else 0.0, cmd.status == "solved",
+                                    (cmd.t_solve_end_ns - cmd.t_solve_start_ns) / 1e3)
+            return
         wd_ns = self.scenario.sim.watchdog_timeout_ms * 1e6
         with self._lock:
             fresh_source = car.last_valid_ns is None or t_recv - car.last_valid_ns > wd_ns
@@ -151,6 +179,28 @@ class SimNode:
             # restarted controller (counting from 1 again) rejoins.
             car.last_cmd_seq = cmd.seq
             car.mailbox = (cmd, t_recv)
+
+    def _on_output(self, key: str, payload: bytes) -> None:
+        out = self._out_dec.decode(payload)
+        if out is None:
+            return
+        t_recv = self.clock.now_ns()
+        car = self.cars.get(out.car_id)
+        try:
+            key_ok = keys.parse_car_id(key) == out.car_id
+        except ValueError:
+            key_ok = False
+        with self._lock:
+            if car is None or not key_ok:
+                self.mismatched_ids += 1
+                return
+            car.mailbox = (out, t_recv)  # type: ignore[assignment]
+
+    def _on_timing(self, key: str, payload: bytes) -> None:
+        rec = self._timing_dec.decode(payload)
+        if rec is not None and rec.car_id in self.cars:
+            with self._lock:
+                self.latency.add(rec)
 
     # -------------------------------------------------------------------------------------------- step
     def step(self) -> None:
@@ -168,7 +218,9 @@ class SimNode:
                 mb, car.mailbox = car.mailbox, None
             if mb is not None:
                 cmd, t_recv = mb
-                car.pending.append((t_recv + lat_ns, cmd, t_recv))
+                # An actuator output is already applied on the car; a command takes cmd_latency_ms.
+                t_eff = t_recv if isinstance(cmd, ActuatorOutput) else t_recv + lat_ns
+                car.pending.append((t_eff, cmd, t_recv))
             # Integrate piecewise over this step: each command takes effect at its own time (receive time
             # + latency, as on the car), not at the next step boundary.
             t = self._t_plant_ns
@@ -206,9 +258,16 @@ class SimNode:
     def _plant_of(self, t_wall_ns: int) -> int:
         return t_wall_ns - (self._offset_ns or 0)
 
-    def _apply(self, car: _Car, cmd: CarCommand, t_recv: int, t_applied_wall: int) -> None:
+    def _apply(self, car: _Car, cmd: CarCommand | ActuatorOutput, t_recv: int, t_applied_wall: int) -> None:
         """The car starts executing ``cmd`` (stamped for the latency table)."""
         car.v_cmd, car.delta_cmd = (0.0, 0.0) if cmd.stop else (cmd.v_mps, cmd.delta_rad)
+        if isinstance(cmd, ActuatorOutput):
+            car.last_valid_ns = t_recv
+            car.watchdog_active = False
+            car.commands_applied += 1
+            car.stop_commands += int(cmd.stop)
+            car.watchdog_trips_actuator = max(car.watchdog_trips_actuator, int(cmd.watchdog))
+            return
         car.last_valid_ns = t_recv
         car.watchdog_active = False
         car.commands_applied += 1
@@ -238,8 +297,18 @@ class SimNode:
                                      self.scenario.vehicle, self.plant)
 
     def _acquire(self, now_ns: int) -> None:
-        """Sample every car's state as a camera would and queue it for publication after the delay."""
+        """Sample every car's state as a camera would and queue it for publication after the delay.
+        In "truth" mode the exact pose goes out at once (the camera pipeline adds its own effects)."""
         sim = self.scenario.sim
+        if self.states_mode == "truth":
+            for car in self.cars.values():
+                s = car.state
+                car.seq += 1
+                omega = s.v_mps * math.tan(s.delta_rad) / self.scenario.vehicle.wheelbase_m
+                car.outbox.append((now_ns, CarState(
+                    car_id=car.id, seq=car.seq, x_m=s.x_m, y_m=s.y_m, theta_rad=s.theta_rad, v_mps=s.v_mps,
+                    omega_radps=omega, t_acquired_ns=now_ns, t_processed_ns=now_ns, source="sim")))
+            return
         delay_ns = int(sim.state_delay_ms * 1e6)
         for car in self.cars.values():
             s = car.state
@@ -276,7 +345,8 @@ class SimNode:
                 _, st = car.outbox.popleft()
                 if st.t_processed_ns != now:
                     st = msgspec.structs.replace(st, t_processed_ns=now)  # stamp when it actually leaves
-                self.bus.publish(keys.car_state(car.id), encode(st))
+                key = keys.car_state(car.id) if self.states_mode == "sim" else keys.car_truth(car.id)
+                self.bus.publish(key, encode(st))
 
     def _log_viz(self) -> None:
         """Log cars and their newest command at ``viz_hz`` (logging costs ~0.5 ms per car; every step
@@ -328,8 +398,8 @@ class SimNode:
         cars = {}
         for cid, car in self.cars.items():
             d = car.metrics.summary()
-            d.update(watchdog_trips=car.watchdog_trips, commands_applied=car.commands_applied,
-                     stop_commands=car.stop_commands)
+            d.update(watchdog_trips=car.watchdog_trips + car.watchdog_trips_actuator,
+                     commands_applied=car.commands_applied, stop_commands=car.stop_commands)
             cars[cid] = d
         return {
             "scenario": self.scenario.name,
