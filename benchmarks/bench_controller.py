@@ -44,8 +44,13 @@ def replay(name: str) -> dict:
         tr = res.traces[car.id]
         others = [res.traces[c.id] for j, c in enumerate(sc.cars) if j != i]
         for k in range(len(tr["t"])):
-            nbs = [Neighbour(o["x"][k], o["y"][k], o["v"][k] * math.cos(o["theta"][k]), o["v"][k] * math.sin(o["theta"][k]))
-                   for o in others if k < len(o["t"])]
+            nbs = [
+                Neighbour(
+                    o["x"][k], o["y"][k], o["v"][k] * math.cos(o["theta"][k]), o["v"][k] * math.sin(o["theta"][k])
+                )
+                for o in others
+                if k < len(o["t"])
+            ]
             obs = Observation(tr["x"][k], tr["y"][k], tr["theta"][k], tr["v"][k])
             t0 = time.perf_counter_ns()
             r = ctrl.step(obs, nbs, sc.sim.dt_s)
@@ -93,7 +98,9 @@ def cvxpy_baseline(qps: list, n_steps: int, rebuild: bool) -> dict:
         try:
             if rebuild:
                 zz = cp.Variable(3)
-                pr = cp.Problem(cp.Minimize(0.5 * cp.quad_form(zz, P_i) + q_i @ zz), [A_i @ zz >= lo_f, A_i @ zz <= up_f])
+                pr = cp.Problem(
+                    cp.Minimize(0.5 * cp.quad_form(zz, P_i) + q_i @ zz), [A_i @ zz >= lo_f, A_i @ zz <= up_f]
+                )
                 pr.solve()
                 val = zz.value
             else:
@@ -107,7 +114,8 @@ def cvxpy_baseline(qps: list, n_steps: int, rebuild: bool) -> dict:
         if val is not None:
             errs.append(float(np.max(np.abs(val - mine))))
     return {
-        "formulation": "new cvxpy Problem every step, default solver" if rebuild
+        "formulation": "new cvxpy Problem every step, default solver"
+        if rebuild
         else "parametrised cvxpy Problem compiled once, Clarabel",
         "steps": int(len(idx)),
         "solver_failures": failed,
@@ -157,18 +165,28 @@ def main() -> int:
         },
     }
     for r in (one, four):
-        print(f"{r['scenario']:<10} {r['cars']} car(s), {r['qp_rows']} QP rows: step median {r['step_median_us']:.0f} us, "
-              f"p99 {r['step_p99_us']:.0f} us; OSQP called on {100 * r['osqp_called_fraction']:.0f}% of steps, "
-              f"those: median {r['osqp_steps_median_us']:.0f} us, p99 {r['osqp_steps_p99_us']:.0f} us")
+        print(
+            f"{r['scenario']:<10} {r['cars']} car(s), {r['qp_rows']} QP rows: "
+            f"step median {r['step_median_us']:.0f} us, "
+            f"p99 {r['step_p99_us']:.0f} us; OSQP called on {100 * r['osqp_called_fraction']:.0f}% of steps, "
+            f"those: median {r['osqp_steps_median_us']:.0f} us, p99 {r['osqp_steps_p99_us']:.0f} us"
+        )
     for c in (cvx, cvx_param):
-        print(f"cvxpy, {c['formulation']} (same QPs, {c['steps']}): median {c['median_us']:.0f} us, "
-              f"p99 {c['p99_us']:.0f} us, median |z - ours| {c['median_abs_solution_difference']:.1e}, "
-              f"{c['solver_failures']} solver failures")
-    print(f"speed-up vs cvxpy rebuilt per step: {out['speedup_vs_cvxpy_osqp_steps']:.0f}x on steps that call OSQP, "
-          f"{out['speedup_vs_cvxpy_all_steps']:.0f}x over all steps; vs the parametrised cvxpy problem: "
-          f"{out['speedup_vs_cvxpy_parametrised_osqp_steps']:.1f}x")
+        print(
+            f"cvxpy, {c['formulation']} (same QPs, {c['steps']}): median {c['median_us']:.0f} us, "
+            f"p99 {c['p99_us']:.0f} us, median |z - ours| {c['median_abs_solution_difference']:.1e}, "
+            f"{c['solver_failures']} solver failures"
+        )
+    print(
+        f"speed-up vs cvxpy rebuilt per step: {out['speedup_vs_cvxpy_osqp_steps']:.0f}x on steps that call OSQP, "
+        f"{out['speedup_vs_cvxpy_all_steps']:.0f}x over all steps; vs the parametrised cvxpy problem: "
+        f"{out['speedup_vs_cvxpy_parametrised_osqp_steps']:.1f}x"
+    )
     for r in rates:
-        print(f"closed loop {r['scenario']}: {r['car_steps_per_s']:.0f} car-steps/s ({r['car_steps']} in {r['wall_s']:.2f} s)")
+        print(
+            f"closed loop {r['scenario']}: {r['car_steps_per_s']:.0f} car-steps/s "
+            f"({r['car_steps']} in {r['wall_s']:.2f} s)"
+        )
     print("targets:", ", ".join(f"{k}: {'met' if v else 'MISSED'}" for k, v in out["targets"].items()))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -56,6 +55,7 @@ def state_to_command(n: int = 2000) -> dict:
     lat_ms: list[float] = []
     dec = Decoder(CarCommand)
     with open_bus(listen=[ep], connect=[ep], name="bench", express=True) as bus:
+
         def on_cmd(key: str, payload: bytes) -> None:
             t = time.time_ns()
             c = dec.decode(payload)
@@ -63,8 +63,21 @@ def state_to_command(n: int = 2000) -> dict:
                 lat_ms.append((t - sent.pop(c.state_seq)) / 1e6)
 
         bus.subscribe(keys.car_cmd("car1"), on_cmd)
-        ctrl = subprocess.Popen([sys.executable, "-m", "services.controller", "--car", "car1", "--connect", ep,
-                                 "--listen", "tcp/127.0.0.1:0"], cwd=REPO, env=env())
+        ctrl = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "services.controller",
+                "--car",
+                "car1",
+                "--connect",
+                ep,
+                "--listen",
+                "tcp/127.0.0.1:0",
+            ],
+            cwd=REPO,
+            env=env(),
+        )
         try:
             ann = encode(ScenarioAnnouncement(scenario_json=to_json(sc), t_published_ns=time.time_ns()))
             x0, y0, th = 0.0, 0.0, 0.0
@@ -76,9 +89,23 @@ def state_to_command(n: int = 2000) -> dict:
                 now = time.time_ns()
                 sent[k] = now
                 x = x0 + 0.004 * (k % 100)  # 0.2-0.6 m along the first straight, clear of obstacles
-                bus.publish(keys.car_state("car1"), encode(CarState(
-                    car_id="car1", seq=k, x_m=x, y_m=y0, theta_rad=th, v_mps=0.4, omega_radps=0.0,
-                    t_acquired_ns=now, t_processed_ns=now, source="sim")))
+                bus.publish(
+                    keys.car_state("car1"),
+                    encode(
+                        CarState(
+                            car_id="car1",
+                            seq=k,
+                            x_m=x,
+                            y_m=y0,
+                            theta_rad=th,
+                            v_mps=0.4,
+                            omega_radps=0.0,
+                            t_acquired_ns=now,
+                            t_processed_ns=now,
+                            source="sim",
+                        )
+                    ),
+                )
                 t_next += 0.01
                 time.sleep(max(t_next - time.monotonic(), 0))
             time.sleep(0.2)
@@ -86,8 +113,13 @@ def state_to_command(n: int = 2000) -> dict:
             ctrl.send_signal(signal.SIGINT)
             ctrl.wait(10)
     a = np.array(lat_ms)
-    return {"states": n, "answered": int(a.size), "median_ms": float(np.median(a)),
-            "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+    return {
+        "states": n,
+        "answered": int(a.size),
+        "median_ms": float(np.median(a)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+    }
 
 
 def capacity(n_cars: int, duration_s: float) -> dict:
@@ -99,12 +131,32 @@ def capacity(n_cars: int, duration_s: float) -> dict:
     dec = Decoder(TimingRecord)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     with open_bus(connect=[ep], listen=["tcp/127.0.0.1:0"], name="bench-timing") as bus:
-        bus.subscribe(keys.all_car_timings(),
-                      lambda k, p: (r := dec.decode(p)) and loops.append((r.t_cmd_applied_ns - r.t_state_acquired_ns) / 1e6))
+        bus.subscribe(
+            keys.all_car_timings(),
+            lambda k, p: (r := dec.decode(p)) and loops.append((r.t_cmd_applied_ns - r.t_state_acquired_ns) / 1e6),
+        )
         t0 = time.monotonic()
-        proc = subprocess.run([sys.executable, "-m", "services.sim", "--cars", str(n_cars), "--duration", str(duration_s),
-                               "--listen", ep, "--connect", ep, "--summary", str(out), "--quiet"],
-                              cwd=REPO, env=env(), timeout=duration_s + 120)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "services.sim",
+                "--cars",
+                str(n_cars),
+                "--duration",
+                str(duration_s),
+                "--listen",
+                ep,
+                "--connect",
+                ep,
+                "--summary",
+                str(out),
+                "--quiet",
+            ],
+            cwd=REPO,
+            env=env(),
+            timeout=duration_s + 120,
+        )
         wall = time.monotonic() - t0
         time.sleep(0.3)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -136,8 +188,18 @@ def delay_compensation() -> dict:
     for predict in (True, False):
         c = run_inmemory(load_scenario("lab", over), 40.0, predict=predict)["cars"]["car1"]
         res["compensated" if predict else "uncompensated"] = {
-            k: c[k] for k in ("collided", "completed", "lap_time_s", "min_clearance_obstacles_m",
-                              "min_clearance_boundaries_m", "mean_abs_cte_m", "mean_speed_mps", "score")}
+            k: c[k]
+            for k in (
+                "collided",
+                "completed",
+                "lap_time_s",
+                "min_clearance_obstacles_m",
+                "min_clearance_boundaries_m",
+                "mean_abs_cte_m",
+                "mean_speed_mps",
+                "score",
+            )
+        }
     return {"scenario": "lab", "overrides": over, **res}
 
 
@@ -148,35 +210,45 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=15.0, help="seconds per capacity run (default 15)")
     args = ap.parse_args()
     lat = state_to_command()
-    print(f"state -> command across processes: median {lat['median_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms, "
-          f"max {lat['max_ms']:.2f} ms ({lat['answered']}/{lat['states']} answered)")
+    print(
+        f"state -> command across processes: median {lat['median_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms, "
+        f"max {lat['max_ms']:.2f} ms ({lat['answered']}/{lat['states']} answered)"
+    )
     caps = []
     for n in [int(x) for x in args.cars.split(",")]:
         c = capacity(n, args.duration)
         caps.append(c)
-        print(f"{n} car(s) at 100 Hz: loop rate {c['loop_rate_hz']:.1f} Hz, {c['cycles_within_one_step_pct']:.2f} % "
-              f"of {c['cycles']} cycles closed within 10 ms (total loop median {c['total_loop_median_ms']:.2f} ms, "
-              f"p99 {c['total_loop_p99_ms']:.2f} ms), late sim steps {c['late_steps']}/{c['sim_steps']}, "
-              f"CPU {c['cpu_cores_used']:.2f} cores, collision: {c['collided_any']}")
+        print(
+            f"{n} car(s) at 100 Hz: loop rate {c['loop_rate_hz']:.1f} Hz, {c['cycles_within_one_step_pct']:.2f} % "
+            f"of {c['cycles']} cycles closed within 10 ms (total loop median {c['total_loop_median_ms']:.2f} ms, "
+            f"p99 {c['total_loop_p99_ms']:.2f} ms), late sim steps {c['late_steps']}/{c['sim_steps']}, "
+            f"CPU {c['cpu_cores_used']:.2f} cores, collision: {c['collided_any']}"
+        )
     dc = delay_compensation()
     for k in ("compensated", "uncompensated"):
         r = dc[k]
-        print(f"lab, 60 ms state age, heading from displacement, {k}: collided {r['collided']}, lap "
-              f"{r['lap_time_s']} s, min clearance obstacles {100 * r['min_clearance_obstacles_m']:.1f} cm, "
-              f"boundaries {100 * r['min_clearance_boundaries_m']:.1f} cm, mean |cte| {100 * r['mean_abs_cte_m']:.2f} cm")
+        print(
+            f"lab, 60 ms state age, heading from displacement, {k}: collided {r['collided']}, lap "
+            f"{r['lap_time_s']} s, min clearance obstacles {100 * r['min_clearance_obstacles_m']:.1f} cm, "
+            f"boundaries {100 * r['min_clearance_boundaries_m']:.1f} cm, mean |cte| {100 * r['mean_abs_cte_m']:.2f} cm"
+        )
     four = next((c for c in caps if c["cars"] == 4), None)
     targets = {
         "state_to_command_median<=1ms": lat["median_ms"] <= 1.0,
         "state_to_command_p99<=5ms": lat["p99_ms"] <= 5.0,
-        "4cars_100Hz_99pct_on_time": bool(four and four["cycles_within_one_step_pct"] >= 99.0
-                                          and four["loop_rate_hz"] >= 99.0),
+        "4cars_100Hz_99pct_on_time": bool(
+            four and four["cycles_within_one_step_pct"] >= 99.0 and four["loop_rate_hz"] >= 99.0
+        ),
         "compensated_collision_free": not dc["compensated"]["collided"],
     }
     print("targets:", ", ".join(f"{k}: {'met' if v else 'MISSED'}" for k, v in targets.items()))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"state_to_command": lat, "capacity": caps, "delay_compensation": dc,
-                                         "targets": targets}, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {"state_to_command": lat, "capacity": caps, "delay_compensation": dc, "targets": targets}, indent=2
+            )
+        )
     return 0
 
 

@@ -247,7 +247,9 @@ def _struct_at(path: str) -> type | None:
         if part not in hints:
             return None
         tp = hints[part]
-        while typing.get_origin(tp) in (list, typing.Union) or str(typing.get_origin(tp)) == "<class 'types.UnionType'>":
+        while (
+            typing.get_origin(tp) in (list, typing.Union) or str(typing.get_origin(tp)) == "<class 'types.UnionType'>"
+        ):
             args = [a for a in typing.get_args(tp) if a is not type(None)]
             tp = args[0]
     return tp if isinstance(tp, type) and issubclass(tp, Struct) else None
@@ -329,9 +331,7 @@ def _check_consistency(s: Scenario, origin: str) -> None:
         by_track = ob.s_frac is not None
         absolute = ob.x_m is not None or ob.y_m is not None
         if by_track == absolute or (absolute and (ob.x_m is None or ob.y_m is None)):
-            raise ConfigError(
-                f"{origin}: key 'obstacles.{i}': expected either s_frac (+ offset_m) or both x_m and y_m"
-            )
+            raise ConfigError(f"{origin}: key 'obstacles.{i}': expected either s_frac (+ offset_m) or both x_m and y_m")
     for i, seg in enumerate(s.track.segments):
         if seg.kind == "straight" and seg.length_m <= 0:
             raise ConfigError(f"{origin}: key 'track.segments.{i}.length_m': expected > 0 for a straight")

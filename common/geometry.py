@@ -18,7 +18,11 @@ from common.config import ObstacleConfig, Scenario, TrackConfig
 
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
     """Wrap an angle (rad) to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi if isinstance(a, np.ndarray) else (a + math.pi) % (2 * math.pi) - math.pi
+    return (
+        (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+        if isinstance(a, np.ndarray)
+        else (a + math.pi) % (2 * math.pi) - math.pi
+    )
 
 
 @dataclass(frozen=True)
@@ -57,8 +61,9 @@ class _Polyline:
         a, b = p[idx], q[idx]
         ab = b - a
         l2 = np.maximum(ab[:, 0] ** 2 + ab[:, 1] ** 2, 1e-18)
-        return _Polyline(a[:, 0].copy(), a[:, 1].copy(), b[:, 0].copy(), b[:, 1].copy(),
-                         ab[:, 0].copy(), ab[:, 1].copy(), 1.0 / l2)
+        return _Polyline(
+            a[:, 0].copy(), a[:, 1].copy(), b[:, 0].copy(), b[:, 1].copy(), ab[:, 0].copy(), ab[:, 1].copy(), 1.0 / l2
+        )
 
     def nearest(self, x: float, y: float, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For segments lo..hi-1 (padded indices, last axis): parameter t, nearest points (qx, qy) and
@@ -93,7 +98,16 @@ class Track:
         object.__setattr__(self, "_centre", c)
         sl = slice(_PAD, _PAD + self.n)
         # Plain-Python copies for the scalar walk (list indexing beats numpy element access).
-        segs = list(zip(c.ax[sl].tolist(), c.ay[sl].tolist(), c.abx[sl].tolist(), c.aby[sl].tolist(), c.inv_l2[sl].tolist(), strict=True))
+        segs = list(
+            zip(
+                c.ax[sl].tolist(),
+                c.ay[sl].tolist(),
+                c.abx[sl].tolist(),
+                c.aby[sl].tolist(),
+                c.inv_l2[sl].tolist(),
+                strict=True,
+            )
+        )
         object.__setattr__(self, "_segs", segs)
         object.__setattr__(self, "_seg_heading", np.arctan2(c.aby[sl], c.abx[sl]).tolist())
         object.__setattr__(self, "_s_list", self.s.tolist())
@@ -179,7 +193,9 @@ class Track:
         _, _, _, d2 = c.nearest(x, y, lo, hi)
         return self._projection_on((lo + int(np.argmin(d2)) - _PAD) % n, x, y)
 
-    def boundary_nearest(self, index: int, half_window_m: float, x: float, y: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def boundary_nearest(
+        self, index: int, half_window_m: float, x: float, y: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nearest points (qx, qy) and squared distances d2 from (x, y) to the left and right boundary
         segments within ``half_window_m`` of arc length of centreline station ``index``."""
         k = self.boundary_stride

@@ -26,8 +26,15 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("state age at solve", "t_state_acquired_ns", "t_solve_start_ns"),
 )
 #: What each row means for the thesis' Table 7.1 (our rows are finer-grained).
-THESIS_MS = {"image acquisition": 6.76, "image processing": 27.39, "state transport": 28.29, "QP solution": 7.49, "BLE communication": 4.34,
-             "total loop": 40.0, "state age at solve": 62.44}
+THESIS_MS = {
+    "image acquisition": 6.76,
+    "image processing": 27.39,
+    "state transport": 28.29,
+    "QP solution": 7.49,
+    "BLE communication": 4.34,
+    "total loop": 40.0,
+    "state age at solve": 62.44,
+}
 
 
 @dataclass
@@ -72,8 +79,12 @@ class LatencyTable:
             if not vals:
                 continue
             a = np.asarray(vals)
-            out[name] = {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)),
-                         "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}
+            out[name] = {
+                "median_ms": float(np.median(a)),
+                "p95_ms": float(np.percentile(a, 95)),
+                "p99_ms": float(np.percentile(a, 99)),
+                "n": int(a.size),
+            }
         return out
 
     def format(self) -> str:
@@ -82,8 +93,10 @@ class LatencyTable:
         lines = [f"{'stage':<22}{'median ms':>10}{'p95 ms':>9}{'p99 ms':>9}{'n':>8}{'thesis ms (mean)':>18}"]
         for name, row in s.items():
             th = THESIS_MS.get(name)
-            lines.append(f"{name:<22}{row['median_ms']:>10.3f}{row['p95_ms']:>9.3f}{row['p99_ms']:>9.3f}"
-                         f"{row['n']:>8d}{(f'{th:.2f}' if th is not None else '-'):>18}")
+            lines.append(
+                f"{name:<22}{row['median_ms']:>10.3f}{row['p95_ms']:>9.3f}{row['p99_ms']:>9.3f}"
+                f"{row['n']:>8d}{(f'{th:.2f}' if th is not None else '-'):>18}"
+            )
         rate = self.loop_rate_hz()
         lines.append(f"{'loop rate':<22}{(f'{rate:.1f} Hz' if rate else '-'):>10}{'':>26}{'25 Hz':>18}")
         return "\n".join(lines)

@@ -93,7 +93,9 @@ def bicycle_step(
     lags; the pose is integrated exactly along the resulting arc (constant v and delta over the step).
     """
     v_cmd = min(max(v_cmd_mps, vehicle.v_min_mps), vehicle.v_max_mps)
-    d_cmd = quantize(min(max(delta_cmd_rad, -vehicle.delta_max_rad), vehicle.delta_max_rad), plant.steer_quantization_rad)
+    d_cmd = quantize(
+        min(max(delta_cmd_rad, -vehicle.delta_max_rad), vehicle.delta_max_rad), plant.steer_quantization_rad
+    )
     v = _lag(state.v_mps, v_cmd, plant.speed_lag_s, dt_s)
     d = _lag(state.delta_rad, d_cmd, plant.steer_lag_s, dt_s)
     w = v * math.tan(d) / vehicle.wheelbase_m

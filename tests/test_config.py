@@ -45,7 +45,11 @@ LAB_TRACK = (SCENARIO_DIR / "lab.toml").read_text().split("[[obstacles]]")[0]
     [
         ("[controller]\nalpha_p = 'big'\n", "controller.alpha_p", "Expected `float`, got `str`"),
         ("[controller]\nalpha_p = -1.0\n", "controller.alpha_p", "> 0.0"),
-        ("[controller]\nmode = 'magic'\n", "controller.mode", "Invalid enum value 'magic'; expected one of: cbf, ihocbf, lookahead, clf_cbf"),
+        (
+            "[controller]\nmode = 'magic'\n",
+            "controller.mode",
+            "Invalid enum value 'magic'; expected one of: cbf, ihocbf, lookahead, clf_cbf",
+        ),
         ("[controller]\nalhpa_p = 3.0\n", "controller.alhpa_p", "unknown key (expected one of: mode,"),
         ("[sim]\ndt_s = 0.5\n", "sim.dt_s", "<= 0.02"),
         ("[vehicle]\nv_min_mps = 0.9\n", "vehicle.v_min_mps", "expected <= vehicle.v_max_mps"),
@@ -111,7 +115,9 @@ def test_overrides_apply_and_validate():
 def test_cli_reports_config_errors_with_status_2_and_no_traceback():
     proc = subprocess.run(
         [sys.executable, "-m", "services.sim", "--inprocess", "--set", "controller.alpha_p=abc"],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr

@@ -25,15 +25,29 @@ def _unicycle(x: float, y: float, th: float, v: float, w: float, t: float) -> tu
 
 
 @settings(max_examples=300, deadline=None)
-@given(coord, coord, angle, st.floats(0.0, 0.3), coord, coord, st.floats(0.0, 0.5), speed, rate,
-       st.floats(-1, 1), st.floats(-1, 1))
+@given(
+    coord,
+    coord,
+    angle,
+    st.floats(0.0, 0.3),
+    coord,
+    coord,
+    st.floats(0.0, 0.5),
+    speed,
+    rate,
+    st.floats(-1, 1),
+    st.floats(-1, 1),
+)
 def test_point_barrier_derivative_matches_finite_difference(x, y, th, l, ox, oy, r, v, w, ovx, ovy):
-    rows = B.point_barriers(x, y, th, l, np.array([ox]), np.array([oy]), np.array([r]), np.array([ovx]), np.array([ovy]))
+    rows = B.point_barriers(
+        x, y, th, l, np.array([ox]), np.array([oy]), np.array([r]), np.array([ovx]), np.array([ovy])
+    )
 
     def h_at(t: float) -> float:
         xt, yt, tht = _unicycle(x, y, th, v, w, t)
-        return float(B.point_barriers(xt, yt, tht, l, np.array([ox + ovx * t]), np.array([oy + ovy * t]),
-                                      np.array([r])).h[0])
+        return float(
+            B.point_barriers(xt, yt, tht, l, np.array([ox + ovx * t]), np.array([oy + ovy * t]), np.array([r])).h[0]
+        )
 
     eps = 1e-6
     fd = (h_at(eps) - h_at(-eps)) / (2 * eps)
@@ -43,8 +57,19 @@ def test_point_barrier_derivative_matches_finite_difference(x, y, th, l, ox, oy,
 
 
 @settings(max_examples=200, deadline=None)
-@given(coord, coord, angle, speed, coord, coord, st.floats(0.0, 0.5), st.floats(-3, 3), rate,
-       st.floats(0.1, 5), st.floats(0.1, 5))
+@given(
+    coord,
+    coord,
+    angle,
+    speed,
+    coord,
+    coord,
+    st.floats(0.0, 0.5),
+    st.floats(-3, 3),
+    rate,
+    st.floats(0.1, 5),
+    st.floats(0.1, 5),
+)
 def test_ihocbf_psi2_matches_finite_difference(x, y, th, v, ox, oy, r, a, w, a1, a2):
     """psi_2 = h'' + (a1 + a2) h' + a1 a2 h along x' = v cos, y' = v sin, theta' = omega, v' = a (eq. 4.3)."""
 
@@ -78,8 +103,19 @@ def test_ihocbf_psi2_matches_finite_difference(x, y, th, v, ox, oy, r, a, w, a1,
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1.0, 1.0), st.floats(0.0, 0.2), speed, rate,
-       st.floats(0.05, 1.0), st.floats(-3.0, 3.0), st.floats(0.1, 10), st.floats(0.1, 100), st.floats(0.1, 10))
+@given(
+    st.floats(-1, 1),
+    st.floats(-1, 1),
+    st.floats(-1.0, 1.0),
+    st.floats(0.0, 0.2),
+    speed,
+    rate,
+    st.floats(0.05, 1.0),
+    st.floats(-3.0, 3.0),
+    st.floats(0.1, 10),
+    st.floats(0.1, 100),
+    st.floats(0.1, 10),
+)
 def test_clf_derivative_matches_finite_difference(x, y, e_th0, l, v, w, v_ref, kappa, qx, qy, qth):
     """V' = G [v, omega]^T + c (thesis sec. 4.3) for a reference point moving along a circle of curvature
     kappa at speed v_ref (omega_ref = v_ref * kappa), and the car moving as a unicycle."""

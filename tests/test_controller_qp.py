@@ -17,8 +17,13 @@ from services.sim.core import simulate
 
 @pytest.mark.parametrize(
     ("scenario", "over"),
-    [("lab", []), ("lab", ["controller.mode=lookahead"]), ("lab", ["controller.mode=ihocbf"]),
-     ("four_cars", []), ("follow", ["controller.car_barrier=static"])],
+    [
+        ("lab", []),
+        ("lab", ["controller.mode=lookahead"]),
+        ("lab", ["controller.mode=ihocbf"]),
+        ("four_cars", []),
+        ("follow", ["controller.car_barrier=static"]),
+    ],
 )
 def test_every_barrier_row_holds_at_every_solved_step(scenario, over):
     """Replay a closed-loop run through a fresh controller: at each solved step h' + alpha(h) >= -1e-6 on
@@ -34,8 +39,11 @@ def test_every_barrier_row_holds_at_every_solved_step(scenario, over):
     solved = 0
     c = sc.controller
     for k in range(len(tr["t"])):
-        nbs = [Neighbour(o["x"][k], o["y"][k], o["v"][k] * math.cos(o["theta"][k]), o["v"][k] * math.sin(o["theta"][k]))
-               for o in others if k < len(o["t"])]
+        nbs = [
+            Neighbour(o["x"][k], o["y"][k], o["v"][k] * math.cos(o["theta"][k]), o["v"][k] * math.sin(o["theta"][k]))
+            for o in others
+            if k < len(o["t"])
+        ]
         obs = Observation(tr["x"][k], tr["y"][k], tr["theta"][k], tr["v"][k])
         r = ctrl.step(obs, nbs, sc.sim.dt_s)
         if r.status != "solved":

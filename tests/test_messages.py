@@ -17,9 +17,9 @@ from common import keys
 from common.messages import (
     FINITE_BOUND,
     MESSAGE_TYPES,
+    ActuatorOutput,
     CarCommand,
     CarState,
-    ActuatorOutput,
     ControllerStatus,
     Decoder,
     ScenarioAnnouncement,

@@ -11,13 +11,13 @@ from common import keys
 from common.bus import InMemoryHub
 from common.config import load_scenario, to_json
 from common.messages import CarCommand, CarState, Decoder, ScenarioAnnouncement, TimingRecord, encode
+from common.models import unicycle_step
 from common.timing import ManualClock
 from services.controller.predict import SentCommand, predict_pose
 from services.controller.service import ControllerNode, ControllerServiceConfig
 from services.sim.core import simulate
 from services.sim.harness import run_inmemory
 from services.sim.runtime import SimNode
-from common.models import unicycle_step
 
 
 def _collect(bus, key_expr, msg_type):
@@ -28,8 +28,18 @@ def _collect(bus, key_expr, msg_type):
 
 
 def _state(car_id, seq, x, y, th, v, t_ns, delay_ns=0):
-    return CarState(car_id=car_id, seq=seq, x_m=x, y_m=y, theta_rad=th, v_mps=v, omega_radps=0.0,
-                    t_acquired_ns=t_ns, t_processed_ns=t_ns + delay_ns, source="sim")
+    return CarState(
+        car_id=car_id,
+        seq=seq,
+        x_m=x,
+        y_m=y,
+        theta_rad=th,
+        v_mps=v,
+        omega_radps=0.0,
+        t_acquired_ns=t_ns,
+        t_processed_ns=t_ns + delay_ns,
+        source="sim",
+    )
 
 
 @pytest.fixture
@@ -40,8 +50,9 @@ def lab_controller():
     cmds = _collect(test_bus, keys.all_car_cmds(), CarCommand)
     node = ControllerNode(hub.bus("ctrl"), ControllerServiceConfig("car1", stale_state_ms=100), clock)
     node.start()
-    test_bus.publish(keys.world_scenario(), encode(ScenarioAnnouncement(scenario_json=to_json(sc),
-                                                                        t_published_ns=clock.now_ns())))
+    test_bus.publish(
+        keys.world_scenario(), encode(ScenarioAnnouncement(scenario_json=to_json(sc), t_published_ns=clock.now_ns()))
+    )
     return hub, clock, sc, test_bus, cmds, node
 
 
@@ -55,13 +66,20 @@ def test_controller_answers_each_state_with_a_stamped_command(lab_controller):
     assert len(cmds) == 1
     c = cmds[0]
     assert c.status == "solved" and not c.stop and c.state_seq == 1 and c.v_mps == pytest.approx(0.4)
-    assert c.t_state_acquired_ns <= c.t_state_processed_ns <= c.t_received_ns <= c.t_solve_start_ns \
-        <= c.t_solve_end_ns <= c.t_published_ns
+    assert (
+        c.t_state_acquired_ns
+        <= c.t_state_processed_ns
+        <= c.t_received_ns
+        <= c.t_solve_start_ns
+        <= c.t_solve_end_ns
+        <= c.t_published_ns
+    )
     # An older (reordered) state is ignored; garbage and wrong-schema payloads are dropped and counted.
     bus.publish(keys.car_state("car1"), encode(_state("car1", 0, x, y, th, 0.4, t - 5_000_000)))
     bus.publish(keys.car_state("car1"), b"\x00garbage")
-    bus.publish(keys.car_state("car1"), encode(msgspec.structs.replace(_state("car1", 2, x, y, th, 0.4, t),
-                                                                       schema_version=99)))
+    bus.publish(
+        keys.car_state("car1"), encode(msgspec.structs.replace(_state("car1", 2, x, y, th, 0.4, t), schema_version=99))
+    )
     assert len(cmds) == 1 and node.dropped == 2
     bus.publish(keys.car_state("car1"), encode(_state("car1", 3, x, y, th, 0.4, clock.now_ns())))
     assert len(cmds) == 2  # still alive after the bad input
@@ -101,7 +119,8 @@ def test_predict_pose_integrates_the_sent_commands():
     t0 = 1_000_000_000
     # No commands: measured (v, omega) for the whole horizon.
     assert predict_pose(0, 0, 0, 0.5, 1.0, t0, t0 + 60_000_000, []) == pytest.approx(
-        (*unicycle_step(0, 0, 0, 0.5, 1.0, 0.06), 0.5))
+        (*unicycle_step(0, 0, 0, 0.5, 1.0, 0.06), 0.5)
+    )
     # A stop command effective 20 ms in: 20 ms of motion, then standing still.
     sent = [SentCommand(t0 + 20_000_000, 0.0, 0.0)]
     x, y, th, v = predict_pose(0, 0, 0, 0.5, 0.0, t0, t0 + 60_000_000, sent)
@@ -121,9 +140,22 @@ def _sim(scenario="lab", over=()):
 
 
 def _cmd(car_id, seq, v, delta, now, status="solved"):
-    return CarCommand(car_id=car_id, seq=seq, state_seq=0, v_mps=v, omega_radps=0.0, delta_rad=delta,
-                      stop=status != "solved", status=status, t_state_acquired_ns=now, t_state_processed_ns=now,
-                      t_received_ns=now, t_solve_start_ns=now, t_solve_end_ns=now, t_published_ns=now)
+    return CarCommand(
+        car_id=car_id,
+        seq=seq,
+        state_seq=0,
+        v_mps=v,
+        omega_radps=0.0,
+        delta_rad=delta,
+        stop=status != "solved",
+        status=status,
+        t_state_acquired_ns=now,
+        t_state_processed_ns=now,
+        t_received_ns=now,
+        t_solve_start_ns=now,
+        t_solve_end_ns=now,
+        t_published_ns=now,
+    )
 
 
 def test_sim_serves_scenario_publishes_states_and_timing():

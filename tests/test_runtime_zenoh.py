@@ -21,8 +21,7 @@ from common.messages import CarCommand, CarState, Decoder, ScenarioAnnouncement,
 
 pytestmark = pytest.mark.zenoh
 REPO = Path(__file__).resolve().parent.parent
-ROWS = ("image processing", "state transport", "QP solution", "command transport", "total loop",
-        "state age at solve")
+ROWS = ("image processing", "state transport", "QP solution", "command transport", "total loop", "state age at solve")
 
 
 def free_port() -> int:
@@ -48,13 +47,44 @@ def test_two_cars_as_separate_processes_and_the_monitor_table(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     mon_json = tmp_path / "mon.json"
-    mon = py("-m", "services.monitor", "--duration", "25", "--interval", "100", "--connect", ep, "--listen",
-             "tcp/127.0.0.1:0", "--summary", str(mon_json), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    mon = py(
+        "-m",
+        "services.monitor",
+        "--duration",
+        "25",
+        "--interval",
+        "100",
+        "--connect",
+        ep,
+        "--listen",
+        "tcp/127.0.0.1:0",
+        "--summary",
+        str(mon_json),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     s_json = tmp_path / "s.json"
     rrd = tmp_path / "run.rrd"
-    sim = py("-m", "services.sim", "--cars", "2", "--duration", "6", "--listen", ep, "--connect", ep,
-             "--summary", str(s_json), "--rerun", f"save:{rrd}", stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-             text=True)
+    sim = py(
+        "-m",
+        "services.sim",
+        "--cars",
+        "2",
+        "--duration",
+        "6",
+        "--listen",
+        ep,
+        "--connect",
+        ep,
+        "--summary",
+        str(s_json),
+        "--rerun",
+        f"save:{rrd}",
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     out, err = sim.communicate(timeout=60)
     assert sim.returncode == 0, err
     mon.send_signal(signal.SIGINT)
@@ -82,8 +112,15 @@ def test_two_cars_as_separate_processes_and_the_monitor_table(tmp_path):
 
     reader = RrdReader(rrd)
     paths = {ch.entity_path for ch in reader.stream()}
-    for p in ("/world/track/left", "/world/obstacles", "/world/cars/car1/body", "/world/cars/car2/trail",
-              "/plots/v/car1/safe", "/plots/v/car2/nominal", "/plots/h_min/car1"):
+    for p in (
+        "/world/track/left",
+        "/world/obstacles",
+        "/world/cars/car1/body",
+        "/world/cars/car2/trail",
+        "/plots/v/car1/safe",
+        "/plots/v/car2/nominal",
+        "/plots/h_min/car1",
+    ):
         assert p in paths, (p, sorted(paths))
     assert [r.application_id for r in reader.recordings()] == ["up2speed"]
 
@@ -93,8 +130,25 @@ def test_killed_controller_stops_its_car_and_a_restarted_one_rejoins(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     s_json = tmp_path / "s.json"
-    sim = py("-m", "services.sim", "--cars", "2", "--controllers", "external", "--duration", "14", "--listen", ep,
-             "--connect", ep, "--summary", str(s_json), "--quiet", stderr=subprocess.PIPE, text=True)
+    sim = py(
+        "-m",
+        "services.sim",
+        "--cars",
+        "2",
+        "--controllers",
+        "external",
+        "--duration",
+        "14",
+        "--listen",
+        ep,
+        "--connect",
+        ep,
+        "--summary",
+        str(s_json),
+        "--quiet",
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     flags = ["--connect", ep, "--listen", "tcp/127.0.0.1:0"]
     ctrls = {cid: py("-m", "services.controller", "--car", cid, *flags) for cid in ("car1", "car2")}
     speeds: list[tuple[float, float]] = []  # (monotonic time, car1 speed)
@@ -117,8 +171,9 @@ def test_killed_controller_stops_its_car_and_a_restarted_one_rejoins(tmp_path):
     try:
         with test_bus(port, "test") as bus:
             bus.subscribe(keys.car_state("car1"), on_state)
-            bus.watch_liveliness(keys.all_controller_liveliness(),
-                                 lambda k, up: alive.__setitem__(keys.parse_car_id(k), up))
+            bus.watch_liveliness(
+                keys.all_controller_liveliness(), lambda k, up: alive.__setitem__(keys.parse_car_id(k), up)
+            )
             assert wait_for(lambda: speeds and speeds[-1][1] > 0.2, 30), "car1 never got going"
             assert alive.get("car1") is True
             # Garbage on car1's command key: dropped and counted by the sim, the car keeps driving.
@@ -156,15 +211,27 @@ def test_controller_publishes_stop_when_the_state_stream_stops():
     dec = Decoder(CarCommand)
     with open_bus(listen=[ep], connect=[ep], name="fake-sim") as bus:
         bus.subscribe(keys.car_cmd("car1"), lambda k, p: (m := dec.decode(p)) and cmds.append((time.monotonic(), m)))
-        ctrl = py("-m", "services.controller", "--car", "car1", "--stale-ms", "100", "--connect", ep, "--listen",
-                  "tcp/127.0.0.1:0")
+        ctrl = py(
+            "-m",
+            "services.controller",
+            "--car",
+            "car1",
+            "--stale-ms",
+            "100",
+            "--connect",
+            ep,
+            "--listen",
+            "tcp/127.0.0.1:0",
+        )
         try:
             stop = threading.Event()
 
             def announce() -> None:
                 while not stop.wait(0.1):
-                    bus.publish(keys.world_scenario(), encode(ScenarioAnnouncement(
-                        scenario_json=to_json(sc), t_published_ns=time.time_ns())))
+                    bus.publish(
+                        keys.world_scenario(),
+                        encode(ScenarioAnnouncement(scenario_json=to_json(sc), t_published_ns=time.time_ns())),
+                    )
 
             threading.Thread(target=announce, daemon=True).start()
             seq = 0
@@ -175,9 +242,23 @@ def test_controller_publishes_stop_when_the_state_stream_stops():
                 seq += 1
                 x += 0.004
                 now = time.time_ns()
-                bus.publish(keys.car_state("car1"), encode(CarState(
-                    car_id="car1", seq=seq, x_m=x, y_m=0.0, theta_rad=0.0, v_mps=0.4, omega_radps=0.0,
-                    t_acquired_ns=now, t_processed_ns=now, source="sim")))
+                bus.publish(
+                    keys.car_state("car1"),
+                    encode(
+                        CarState(
+                            car_id="car1",
+                            seq=seq,
+                            x_m=x,
+                            y_m=0.0,
+                            theta_rad=0.0,
+                            v_mps=0.4,
+                            omega_radps=0.0,
+                            t_acquired_ns=now,
+                            t_processed_ns=now,
+                            source="sim",
+                        )
+                    ),
+                )
                 time.sleep(0.01)
             assert sum(c.status == "solved" for _, c in cmds) >= 50
             t_silent = time.monotonic()

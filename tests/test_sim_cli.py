@@ -9,9 +9,21 @@ import sys
 import numpy as np
 
 SUMMARY_KEYS = {
-    "collided", "completed", "trapped", "progress", "lap_time_s", "min_clearance_obstacles_m",
-    "min_clearance_boundaries_m", "min_clearance_cars_m", "mean_abs_cte_m", "mean_speed_mps", "delta_v_abs",
-    "score", "qp_infeasible_steps", "qp_time_median_us", "qp_time_p99_us",
+    "collided",
+    "completed",
+    "trapped",
+    "progress",
+    "lap_time_s",
+    "min_clearance_obstacles_m",
+    "min_clearance_boundaries_m",
+    "min_clearance_cars_m",
+    "mean_abs_cte_m",
+    "mean_speed_mps",
+    "delta_v_abs",
+    "score",
+    "qp_infeasible_steps",
+    "qp_time_median_us",
+    "qp_time_p99_us",
 }
 TRACE_KEYS = {"t", "x", "y", "theta", "v", "omega", "delta", "v_nom", "omega_nom", "h_min", "slack", "status"}
 
@@ -19,9 +31,23 @@ TRACE_KEYS = {"t", "x", "y", "theta", "v", "omega", "delta", "v_nom", "omega_nom
 def test_inprocess_lab_writes_summary_trace_and_plot(tmp_path):
     s, t, p = tmp_path / "s.json", tmp_path / "t.npz", tmp_path / "p.png"
     proc = subprocess.run(
-        [sys.executable, "-m", "services.sim", "--inprocess", "--scenario", "lab", "--summary", str(s),
-         "--trace", str(t), "--plot", str(p)],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "services.sim",
+            "--inprocess",
+            "--scenario",
+            "lab",
+            "--summary",
+            str(s),
+            "--trace",
+            str(t),
+            "--plot",
+            str(p),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
     assert "no collision" in proc.stdout
@@ -40,9 +66,24 @@ def test_random_obstacles_flag_changes_the_layout_reproducibly(tmp_path):
     for seed in (1, 1, 2):
         s = tmp_path / f"s{len(outs)}.json"
         proc = subprocess.run(
-            [sys.executable, "-m", "services.sim", "--inprocess", "--random-obstacles", "3", "--seed", str(seed),
-             "--duration", "2", "--summary", str(s), "--quiet"],
-            capture_output=True, text=True, timeout=120,
+            [
+                sys.executable,
+                "-m",
+                "services.sim",
+                "--inprocess",
+                "--random-obstacles",
+                "3",
+                "--seed",
+                str(seed),
+                "--duration",
+                "2",
+                "--summary",
+                str(s),
+                "--quiet",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
         )
         assert proc.returncode == 0, proc.stderr
         assert proc.stdout == ""
@@ -51,9 +92,17 @@ def test_random_obstacles_flag_changes_the_layout_reproducibly(tmp_path):
 
 
 def test_bad_flag_values_exit_2_with_a_message():
-    proc = subprocess.run([sys.executable, "-m", "services.sim", "--inprocess", "--duration", "-1"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.sim", "--inprocess", "--duration", "-1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2 and "error: --duration: expected 0 < S <= 3600 seconds, got -1.0" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "services.sim", "--inprocess", "--random-obstacles", "40"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.sim", "--inprocess", "--random-obstacles", "40"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2 and "error: --random-obstacles 40: cannot place 40 obstacles" in proc.stderr

@@ -20,7 +20,9 @@ def car(res, cid: str = "car1") -> dict:
 def reaction_distance(res, obstacle: int = 0) -> float:
     """Distance from the car to an obstacle at the first step where the QP departs from the nominal input."""
     tr = res.traces["car1"]
-    dev = np.flatnonzero((np.abs(tr["v"][1:] - tr["v_nom"][1:]) > 0.01) | (np.abs(tr["omega"][1:] - tr["omega_nom"][1:]) > 0.05))
+    dev = np.flatnonzero(
+        (np.abs(tr["v"][1:] - tr["v_nom"][1:]) > 0.01) | (np.abs(tr["omega"][1:] - tr["omega_nom"][1:]) > 0.05)
+    )
     k = int(dev[0]) + 1
     ob = res.obstacles[obstacle]
     return float(np.hypot(tr["x"][k] - ob.x_m, tr["y"][k] - ob.y_m))
@@ -110,7 +112,9 @@ def test_f_clf_without_lookahead_tracks_worse():
     sc = replace(sc, obstacles=[])
     cte = {}
     for l in (0.0, 0.04):
-        cte[l] = simulate(replace(sc, controller={"lookahead_m": l}), duration_s=15.0).summary["cars"]["car1"]["mean_abs_cte_m"]
+        cte[l] = simulate(replace(sc, controller={"lookahead_m": l}), duration_s=15.0).summary["cars"]["car1"][
+            "mean_abs_cte_m"
+        ]
     assert cte[0.0] > 3 * cte[0.04]
 
 

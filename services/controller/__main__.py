@@ -19,11 +19,16 @@ from services.controller.service import ControllerServiceConfig, run_controller
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m services.controller", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m services.controller", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--car", required=True, help="car id, as in the scenario")
-    p.add_argument("--predict", action=argparse.BooleanOptionalAction, default=True,
-                   help="delay compensation: predict the car forward by state age + command latency (default on)")
+    p.add_argument(
+        "--predict",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="delay compensation: predict the car forward by state age + command latency (default on)",
+    )
     p.add_argument("--cmd-latency-ms", type=float, default=1.0, help="command sent -> applied, for prediction")
     p.add_argument("--stale-ms", type=float, default=100.0, help="own state older than this -> stop (default 100)")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
@@ -40,8 +45,9 @@ def config_from_args(args: argparse.Namespace) -> ControllerServiceConfig:
         raise UserError(f"--cmd-latency-ms: expected 0..1000, got {args.cmd_latency_ms}")
     if not (0 < args.stale_ms <= 10000):
         raise UserError(f"--stale-ms: expected 0 < ms <= 10000, got {args.stale_ms}")
-    return ControllerServiceConfig(car_id=args.car, predict=args.predict, cmd_latency_ms=args.cmd_latency_ms,
-                                   stale_state_ms=args.stale_ms)
+    return ControllerServiceConfig(
+        car_id=args.car, predict=args.predict, cmd_latency_ms=args.cmd_latency_ms, stale_state_ms=args.stale_ms
+    )
 
 
 def main(cfg: ControllerServiceConfig, args: argparse.Namespace) -> int:
@@ -53,8 +59,13 @@ def main(cfg: ControllerServiceConfig, args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             return 0
     logging.getLogger("services.controller").info(
-        "car %s: %d steps, %d infeasible, %d stale stops, %d dropped", cfg.car_id, node.steps, node.infeasible,
-        node.stale_stops, node.dropped)
+        "car %s: %d steps, %d infeasible, %d stale stops, %d dropped",
+        cfg.car_id,
+        node.steps,
+        node.infeasible,
+        node.stale_stops,
+        node.dropped,
+    )
     return 0
 
 

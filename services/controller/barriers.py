@@ -78,7 +78,15 @@ class HOCBFRows:
 
 
 def ihocbf_rows(
-    x: float, y: float, theta: float, v: float, ox: np.ndarray, oy: np.ndarray, r_m: np.ndarray, alpha1: float, alpha2: float
+    x: float,
+    y: float,
+    theta: float,
+    v: float,
+    ox: np.ndarray,
+    oy: np.ndarray,
+    r_m: np.ndarray,
+    alpha1: float,
+    alpha2: float,
 ) -> HOCBFRows:
     """Integral high-order CBF on the centre distance with auxiliary dynamics v' = a (eq. 4.3):
 
@@ -135,7 +143,8 @@ def clf_row(
     err: TrackingErrors, l_m: float, v_ref: float, omega_ref: float, q_x: float, q_y: float, q_theta: float, eps: float
 ) -> CLFRow:
     """V = (q_x e_x^2 + q_y e_y^2 + q_theta e_theta^2) / 2 and its derivative
-    V' = [q_x e_x cos(e_th) + q_y e_y sin(e_th)] v + [-q_x e_x l sin(e_th) + q_y e_y l cos(e_th) + q_theta e_th] omega + c,
+    V' = [q_x e_x cos(e_th) + q_y e_y sin(e_th)] v
+         + [-q_x e_x l sin(e_th) + q_y e_y l cos(e_th) + q_theta e_th] omega + c,
     c = -q_x e_x v_ref + omega_ref e_x e_y (q_x - q_y) - q_theta e_th omega_ref.
     """
     ex, ey, et = err.e_x, err.e_y, err.e_theta

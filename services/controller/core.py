@@ -339,8 +339,18 @@ class SafetyController:
             v_nom, w_nom = v_ref, (omega_ref if c.omega_nominal == "reference" else 0.0)
         elif c.follower == "stanley":
             v_nom = v_ref
-            w_nom = stanley(self.track, x, y, th, pr_car.s_m, pr_car.lateral_m, v_ref, c.stanley_gain,
-                            self.vehicle.wheelbase_m, car.path_offset_m)
+            w_nom = stanley(
+                self.track,
+                x,
+                y,
+                th,
+                pr_car.s_m,
+                pr_car.lateral_m,
+                v_ref,
+                c.stanley_gain,
+                self.vehicle.wheelbase_m,
+                car.path_offset_m,
+            )
         else:
             v_nom = v_ref
             w_nom = pure_pursuit(self.track, x, y, th, pr_car.s_m, v_ref, c.follower_lookahead_m, car.path_offset_m)

@@ -114,8 +114,9 @@ class ControllerNode:
             log.error("%s", self.errors[-1])
             return
         track = build_track(sc.track)
-        ctrl = SafetyController(track, car, sc.vehicle, sc.controller, place_obstacles(track, sc.obstacles),
-                                max_neighbours=len(sc.cars) - 1)
+        ctrl = SafetyController(
+            track, car, sc.vehicle, sc.controller, place_obstacles(track, sc.obstacles), max_neighbours=len(sc.cars) - 1
+        )
         with self._lock:
             self.scenario, self._scenario_raw, self.ctrl = sc, msg.scenario_json, ctrl
         log.info("car %s: scenario '%s' (%s)", self.cfg.car_id, sc.name, sc.controller.mode)
@@ -160,8 +161,11 @@ class ControllerNode:
             if (t0 - o.t_acquired_ns) / 1e6 > cfg.neighbour_stale_ms:
                 continue
             vx, vy = o.v_mps * math.cos(o.theta_rad), o.v_mps * math.sin(o.theta_rad)
-            ox, oy = (predict_neighbour(o.x_m, o.y_m, vx, vy, (t_target - o.t_acquired_ns) / 1e9)
-                      if cfg.predict else (o.x_m, o.y_m))
+            ox, oy = (
+                predict_neighbour(o.x_m, o.y_m, vx, vy, (t_target - o.t_acquired_ns) / 1e9)
+                if cfg.predict
+                else (o.x_m, o.y_m)
+            )
             nbs.append(Neighbour(ox, oy, vx, vy))
         dt = 0.01 if self._last_solve_ns is None else min(max((t0 - self._last_solve_ns) / 1e9, 0.002), 0.1)
         self._last_solve_ns = t0
@@ -174,12 +178,26 @@ class ControllerNode:
         self._seq += 1
         t_pub = self.clock.now_ns()
         cmd = CarCommand(
-            car_id=cfg.car_id, seq=self._seq, state_seq=st.seq, v_mps=res.v_mps, omega_radps=res.omega_radps,
-            delta_rad=res.delta_rad, stop=not solved, status=res.status, t_state_acquired_ns=st.t_acquired_ns,
-            t_state_processed_ns=st.t_processed_ns, t_received_ns=t_recv, t_solve_start_ns=t0, t_solve_end_ns=t1,
-            t_published_ns=t_pub, v_nom_mps=res.v_nom_mps, omega_nom_radps=res.omega_nom_radps,
-            h_min=res.h_min if math.isfinite(res.h_min) else None, slack=res.slack,
-            active_xy=self.ctrl.active_circles(res), t_state_frame_ns=st.t_frame_ready_ns,
+            car_id=cfg.car_id,
+            seq=self._seq,
+            state_seq=st.seq,
+            v_mps=res.v_mps,
+            omega_radps=res.omega_radps,
+            delta_rad=res.delta_rad,
+            stop=not solved,
+            status=res.status,
+            t_state_acquired_ns=st.t_acquired_ns,
+            t_state_processed_ns=st.t_processed_ns,
+            t_received_ns=t_recv,
+            t_solve_start_ns=t0,
+            t_solve_end_ns=t1,
+            t_published_ns=t_pub,
+            v_nom_mps=res.v_nom_mps,
+            omega_nom_radps=res.omega_nom_radps,
+            h_min=res.h_min if math.isfinite(res.h_min) else None,
+            slack=res.slack,
+            active_xy=self.ctrl.active_circles(res),
+            t_state_frame_ns=st.t_frame_ready_ns,
         )
         self.bus.publish(keys.car_cmd(cfg.car_id), encode(cmd))
         self._sent.append(SentCommand(t_pub + lat_ns, res.v_mps, res.omega_radps))
@@ -189,10 +207,20 @@ class ControllerNode:
         now = self.clock.now_ns()
         self._seq += 1
         cmd = CarCommand(
-            car_id=self.cfg.car_id, seq=self._seq, state_seq=st.seq if st else 0, v_mps=0.0, omega_radps=0.0,
-            delta_rad=0.0, stop=True, status=status,
-            t_state_acquired_ns=st.t_acquired_ns if st else now, t_state_processed_ns=st.t_processed_ns if st else now,
-            t_received_ns=t_recv, t_solve_start_ns=now, t_solve_end_ns=now, t_published_ns=now,
+            car_id=self.cfg.car_id,
+            seq=self._seq,
+            state_seq=st.seq if st else 0,
+            v_mps=0.0,
+            omega_radps=0.0,
+            delta_rad=0.0,
+            stop=True,
+            status=status,
+            t_state_acquired_ns=st.t_acquired_ns if st else now,
+            t_state_processed_ns=st.t_processed_ns if st else now,
+            t_received_ns=t_recv,
+            t_solve_start_ns=now,
+            t_solve_end_ns=now,
+            t_published_ns=now,
         )
         self.bus.publish(keys.car_cmd(self.cfg.car_id), encode(cmd))
         self._sent.append(SentCommand(now + int(self.cfg.cmd_latency_ms * 1e6), 0.0, 0.0))
@@ -211,12 +239,21 @@ class ControllerNode:
                     self._publish_stop(own.state if own else None, now, "stale_stop")
         if (now - self._last_status_ns) / 1e9 >= self.cfg.status_period_s:
             self._last_status_ns = now
-            st = ControllerStatus(car_id=self.cfg.car_id, alive=True, steps=self.steps, infeasible=self.infeasible,
-                                  stale_stops=self.stale_stops, dropped_messages=self.dropped, t_published_ns=now)
+            st = ControllerStatus(
+                car_id=self.cfg.car_id,
+                alive=True,
+                steps=self.steps,
+                infeasible=self.infeasible,
+                stale_stops=self.stale_stops,
+                dropped_messages=self.dropped,
+                t_published_ns=now,
+            )
             self.bus.publish(keys.car_status(self.cfg.car_id), encode(st))
 
 
-def run_controller(bus: Bus, cfg: ControllerServiceConfig, stop: threading.Event, tick_s: float = 0.01) -> ControllerNode:
+def run_controller(
+    bus: Bus, cfg: ControllerServiceConfig, stop: threading.Event, tick_s: float = 0.01
+) -> ControllerNode:
     """Attach a node to ``bus`` and tick it until ``stop`` is set; returns the node (closed)."""
     node = ControllerNode(bus, cfg)
     node.start()

@@ -53,13 +53,17 @@ class Monitor:
 
     def summary(self) -> dict:
         with self._lock:
-            return {"latency": self.table.summary(), "loop_rate_hz": self.table.loop_rate_hz(),
-                    "dropped_messages": self.decoder.dropped_total}
+            return {
+                "latency": self.table.summary(),
+                "loop_rate_hz": self.table.loop_rate_hz(),
+                "dropped_messages": self.decoder.dropped_total,
+            }
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m services.monitor", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m services.monitor", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: Ctrl-C)")
     p.add_argument("--interval", type=float, default=2.0, metavar="S", help="print the table every S seconds")
     p.add_argument("--summary", type=Path, default=None, metavar="PATH", help="write the final table as JSON here")

@@ -35,36 +35,73 @@ class InProcessConfig:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m services.sim", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m services.sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--inprocess", action="store_true", help="run the deterministic simulator in this process")
     p.add_argument("--scenario", default="lab", help="bundled scenario name or path to a TOML file (default: lab)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario field, e.g. --set controller.alpha_p=5 (repeatable)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field, e.g. --set controller.alpha_p=5 (repeatable)",
+    )
     p.add_argument("--seed", type=int, default=None, help="random seed (noise, random obstacles)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds (default: laps done)")
-    p.add_argument("--random-obstacles", type=int, default=None, metavar="N",
-                   help="replace the obstacles by N random ones (seeded by --seed), always leaving a passage")
+    p.add_argument(
+        "--random-obstacles",
+        type=int,
+        default=None,
+        metavar="N",
+        help="replace the obstacles by N random ones (seeded by --seed), always leaving a passage",
+    )
     p.add_argument("--summary", type=Path, default=None, metavar="PATH", help="write the JSON summary here")
     p.add_argument("--trace", type=Path, default=None, metavar="PATH", help="write per-car arrays (npz) here")
     p.add_argument("--plot", type=Path, default=None, metavar="PATH", help="write a PNG figure here")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     rt = p.add_argument_group("real-time run (without --inprocess)")
-    rt.add_argument("--cars", type=int, default=None, metavar="N",
-                    help="run N cars spread round the track (default: the scenario's cars)")
-    rt.add_argument("--controllers", choices=["spawn", "external"], default="spawn",
-                    help="spawn one controller process per car (default) or wait for external ones")
-    rt.add_argument("--predict", action=argparse.BooleanOptionalAction, default=True,
-                    help="spawned controllers compensate delay (default on)")
-    rt.add_argument("--wait-controllers-s", type=float, default=20.0,
-                    help="how long to wait for every car's controller to appear (default 20 s)")
+    rt.add_argument(
+        "--cars",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run N cars spread round the track (default: the scenario's cars)",
+    )
+    rt.add_argument(
+        "--controllers",
+        choices=["spawn", "external"],
+        default="spawn",
+        help="spawn one controller process per car (default) or wait for external ones",
+    )
+    rt.add_argument(
+        "--predict",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="spawned controllers compensate delay (default on)",
+    )
+    rt.add_argument(
+        "--wait-controllers-s",
+        type=float,
+        default=20.0,
+        help="how long to wait for every car's controller to appear (default 20 s)",
+    )
     rt.add_argument("--log-dir", type=Path, default=None, help="write spawned processes' logs here")
-    rt.add_argument("--perception", choices=["off", "sim"], default="off",
-                    help="sim: publish true poses and close the loop through the synthetic camera "
-                         "(spawns python -m services.perception run --source sim)")
-    rt.add_argument("--actuator", choices=["direct", "dry-run"], default="direct",
-                    help="dry-run: drive each car through the BLE bridge and the firmware core "
-                         "(spawns python -m services.actuator_ble --car ID --dry-run per car)")
+    rt.add_argument(
+        "--perception",
+        choices=["off", "sim"],
+        default="off",
+        help="sim: publish true poses and close the loop through the synthetic camera "
+        "(spawns python -m services.perception run --source sim)",
+    )
+    rt.add_argument(
+        "--actuator",
+        choices=["direct", "dry-run"],
+        default="direct",
+        help="dry-run: drive each car through the BLE bridge and the firmware core "
+        "(spawns python -m services.actuator_ble --car ID --dry-run per car)",
+    )
     add_bus_args(p)
     add_rerun_args(p)
     return p
@@ -115,31 +152,48 @@ def with_cars(scenario: Scenario, n: int) -> Scenario:
         s = (i / n) * track.length_m
         # Start clear of obstacles: nothing within 0.6 m ahead or 0.25 m behind the start line.
         for _ in range(200):
-            if all(not (-0.25 <= (o - s + track.length_m / 2) % track.length_m - track.length_m / 2 <= 0.6)
-                   for o in obstacle_s):
+            if all(
+                not (-0.25 <= (o - s + track.length_m / 2) % track.length_m - track.length_m / 2 <= 0.6)
+                for o in obstacle_s
+            ):
                 break
             s = (s + 0.05) % track.length_m
-        cars.append({"id": f"car{i + 1}", "color": _COLOURS[i % len(_COLOURS)], "start_s_frac": s / track.length_m,
-                     "start_offset_m": 0.0, "v_ref_mps": max(base.v_ref_mps * (1 - 0.12 * i), 0.1)})
+        cars.append(
+            {
+                "id": f"car{i + 1}",
+                "color": _COLOURS[i % len(_COLOURS)],
+                "start_s_frac": s / track.length_m,
+                "start_offset_m": 0.0,
+                "v_ref_mps": max(base.v_ref_mps * (1 - 0.12 * i), 0.1),
+            }
+        )
     return replace(scenario, cars=cars)
 
 
 def format_summary(summary: dict) -> str:
     """A short human-readable table of the per-car results."""
-    rows = [f"scenario {summary['scenario']}: {summary['steps']} steps, {summary['sim_time_s']:.2f} s simulated, "
-            f"{'COLLISION' if summary['collided_any'] else 'no collision'}"]
-    hdr = f"{'car':<10}{'lap':>6}{'lap s':>8}{'progress':>9}{'mean v':>8}{'|cte| cm':>9}{'clear obs':>10}" \
-          f"{'clear bnd':>10}{'clear car':>10}{'score':>8}{'QP med us':>10}{'p99 us':>8}"
+    rows = [
+        f"scenario {summary['scenario']}: {summary['steps']} steps, {summary['sim_time_s']:.2f} s simulated, "
+        f"{'COLLISION' if summary['collided_any'] else 'no collision'}"
+    ]
+    hdr = (
+        f"{'car':<10}{'lap':>6}{'lap s':>8}{'progress':>9}{'mean v':>8}{'|cte| cm':>9}{'clear obs':>10}"
+        f"{'clear bnd':>10}{'clear car':>10}{'score':>8}{'QP med us':>10}{'p99 us':>8}"
+    )
     rows.append(hdr)
     for cid, c in summary["cars"].items():
+
         def cm(v: float | None) -> str:
             return f"{100 * v:.1f}" if v is not None else "-"
+
         state = "yes" if c["completed"] else ("COLL" if c["collided"] else ("trap" if c["trapped"] else "no"))
         lap = f"{c['lap_time_s']:.2f}" if c["lap_time_s"] is not None else "-"
-        rows.append(f"{cid:<10}{state:>6}{lap:>8}{c['progress']:>9.3f}{c['mean_speed_mps']:>8.3f}"
-                    f"{100 * c['mean_abs_cte_m']:>9.2f}{cm(c['min_clearance_obstacles_m']):>10}"
-                    f"{cm(c['min_clearance_boundaries_m']):>10}{cm(c['min_clearance_cars_m']):>10}"
-                    f"{c['score']:>8.1f}{c['qp_time_median_us']:>10.0f}{c['qp_time_p99_us']:>8.0f}")
+        rows.append(
+            f"{cid:<10}{state:>6}{lap:>8}{c['progress']:>9.3f}{c['mean_speed_mps']:>8.3f}"
+            f"{100 * c['mean_abs_cte_m']:>9.2f}{cm(c['min_clearance_obstacles_m']):>10}"
+            f"{cm(c['min_clearance_boundaries_m']):>10}{cm(c['min_clearance_cars_m']):>10}"
+            f"{c['score']:>8.1f}{c['qp_time_median_us']:>10.0f}{c['qp_time_p99_us']:>8.0f}"
+        )
     rows.append("(clearances in cm between bodies; score is the thesis' S)")
     return "\n".join(rows)
 

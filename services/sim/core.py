@@ -72,8 +72,12 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
     plant = PlantParams(sim.speed_lag_s, sim.steer_lag_s, sim.steer_quantization_rad)
     n_cars = len(scenario.cars)
     runs: list[CarRun] = []
-    mp = dict(body_radius_m=veh.body_radius_m, goal_m=sim.laps * track.length_m,
-              trapped_window_s=sim.trapped_window_s, trapped_progress_m=sim.trapped_progress_m)
+    mp = dict(
+        body_radius_m=veh.body_radius_m,
+        goal_m=sim.laps * track.length_m,
+        trapped_window_s=sim.trapped_window_s,
+        trapped_progress_m=sim.trapped_progress_m,
+    )
     for car in scenario.cars:
         x, y, th = track.station(car.start_s_frac * track.length_m, car.start_offset_m)
         ctrl = SafetyController(track, car, veh, scenario.controller, obstacles, max_neighbours=n_cars - 1)
@@ -117,8 +121,13 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
         positions = [(r.cfg.id, r.state.x_m, r.state.y_m) for r in runs]
         for i, r in enumerate(runs):
             if not r.metrics.collided:
-                r.metrics.observe((k + 1) * dt, r.state.x_m, r.state.y_m, r.state.v_mps,
-                                  [p for j, p in enumerate(positions) if j != i])
+                r.metrics.observe(
+                    (k + 1) * dt,
+                    r.state.x_m,
+                    r.state.y_m,
+                    r.state.v_mps,
+                    [p for j, p in enumerate(positions) if j != i],
+                )
         if sim.stop_when_done and all(r.metrics.done for r in runs):
             break
 

@@ -17,15 +17,24 @@ from services.controller.service import ControllerNode, ControllerServiceConfig
 from services.sim.runtime import SimNode
 
 
-def run_inmemory(scenario: Scenario, duration_s: float, predict: bool = True, until_done: bool = True) -> dict[str, Any]:
+def run_inmemory(
+    scenario: Scenario, duration_s: float, predict: bool = True, until_done: bool = True
+) -> dict[str, Any]:
     """Run ``scenario`` for ``duration_s`` of simulated time; returns the sim node's summary."""
     hub = InMemoryHub()
     clock = ManualClock()
     sim = SimNode(hub.bus("sim"), scenario, clock)
     nodes = [
-        ControllerNode(hub.bus(f"controller-{c.id}"),
-                       ControllerServiceConfig(c.id, predict=predict, cmd_latency_ms=scenario.sim.cmd_latency_ms,
-                                               stale_state_ms=max(100.0, 2 * scenario.sim.state_delay_ms)), clock)
+        ControllerNode(
+            hub.bus(f"controller-{c.id}"),
+            ControllerServiceConfig(
+                c.id,
+                predict=predict,
+                cmd_latency_ms=scenario.sim.cmd_latency_ms,
+                stale_state_ms=max(100.0, 2 * scenario.sim.state_delay_ms),
+            ),
+            clock,
+        )
         for c in scenario.cars
     ]
     for n in nodes:
@@ -40,8 +49,10 @@ def run_inmemory(scenario: Scenario, duration_s: float, predict: bool = True, un
         if until_done and sim.done():
             break
     out = sim.summary()
-    out["controllers"] = {n.cfg.car_id: {"steps": n.steps, "infeasible": n.infeasible, "stale_stops": n.stale_stops,
-                                         "dropped": n.dropped} for n in nodes}
+    out["controllers"] = {
+        n.cfg.car_id: {"steps": n.steps, "infeasible": n.infeasible, "stale_stops": n.stale_stops, "dropped": n.dropped}
+        for n in nodes
+    }
     for n in nodes:
         n.close()
     sim.close()

@@ -18,8 +18,9 @@ import numpy as np
 from common.geometry import Circle, Track
 
 
-def thesis_score(progress: float, completed: bool, delta_v_abs: float, m_safety: float, mean_abs_cte: float,
-                 collided: bool) -> float:
+def thesis_score(
+    progress: float, completed: bool, delta_v_abs: float, m_safety: float, mean_abs_cte: float, collided: bool
+) -> float:
     """S = 70 r_prog + 100 I_completed - 3 dv_abs - 100 max(0, -m_safety)^2 - 200 |e_cte| - 80 I_collided
     (thesis sec. 5.2)."""
     return (
@@ -144,8 +145,14 @@ class CarMetrics:
             "mean_abs_cte_m": mean_cte,
             "mean_speed_mps": self.sum_speed / n,
             "delta_v_abs": self.delta_v_abs,
-            "score": thesis_score(progress, self.completed, self.delta_v_abs,
-                                  m_safety if math.isfinite(m_safety) else 0.0, mean_cte, self.collided),
+            "score": thesis_score(
+                progress,
+                self.completed,
+                self.delta_v_abs,
+                m_safety if math.isfinite(m_safety) else 0.0,
+                mean_cte,
+                self.collided,
+            ),
             "qp_infeasible_steps": self.infeasible_steps,
             "qp_time_median_us": float(np.median(qt)),
             "qp_time_p99_us": float(np.percentile(qt, 99)),

@@ -13,8 +13,14 @@ from matplotlib.patches import Circle as CirclePatch  # noqa: E402
 
 from services.sim.core import SimResult  # noqa: E402
 
-_COLOURS = {"red": "tab:red", "blue": "tab:blue", "green": "tab:green", "yellow": "gold", "orange": "tab:orange",
-            "purple": "tab:purple"}
+_COLOURS = {
+    "red": "tab:red",
+    "blue": "tab:blue",
+    "green": "tab:green",
+    "yellow": "gold",
+    "orange": "tab:orange",
+    "purple": "tab:purple",
+}
 
 
 def plot_run(result: SimResult, path: str | Path) -> None:
@@ -33,8 +39,16 @@ def plot_run(result: SimResult, path: str | Path) -> None:
     margin = sc.controller.margin_m
     for i, ob in enumerate(result.obstacles):
         ax.add_patch(CirclePatch((ob.x_m, ob.y_m), ob.radius_m, color="dimgray"))
-        ax.add_patch(CirclePatch((ob.x_m, ob.y_m), ob.radius_m + body + margin, fill=False, ls=":", color="k",
-                                 label="safety circle (body)" if i == 0 else None))
+        ax.add_patch(
+            CirclePatch(
+                (ob.x_m, ob.y_m),
+                ob.radius_m + body + margin,
+                fill=False,
+                ls=":",
+                color="k",
+                label="safety circle (body)" if i == 0 else None,
+            )
+        )
     summary = result.summary["cars"]
     for car in sc.cars:
         t = result.traces[car.id]

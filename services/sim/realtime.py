@@ -47,13 +47,30 @@ def spawn(module_args: list[str], log_name: str, args: argparse.Namespace) -> su
     if args.log_dir:
         args.log_dir.mkdir(parents=True, exist_ok=True)
         out = open(args.log_dir / f"{log_name}.log", "w")  # noqa: SIM115 (closed with the process)
-    return subprocess.Popen([sys.executable, "-m", *module_args, *child_bus_flags(args)], stdout=out,
-                            stderr=subprocess.STDOUT if args.log_dir else None, env=env)
+    return subprocess.Popen(
+        [sys.executable, "-m", *module_args, *child_bus_flags(args)],
+        stdout=out,
+        stderr=subprocess.STDOUT if args.log_dir else None,
+        env=env,
+    )
 
 
 def spawn_controllers(car_ids: list[str], args: argparse.Namespace, cmd_latency_ms: float) -> list[subprocess.Popen]:
-    return [spawn(["services.controller", "--car", cid, "--cmd-latency-ms", f"{cmd_latency_ms:.3f}",
-                   "--predict" if args.predict else "--no-predict"], f"controller-{cid}", args) for cid in car_ids]
+    return [
+        spawn(
+            [
+                "services.controller",
+                "--car",
+                cid,
+                "--cmd-latency-ms",
+                f"{cmd_latency_ms:.3f}",
+                "--predict" if args.predict else "--no-predict",
+            ],
+            f"controller-{cid}",
+            args,
+        )
+        for cid in car_ids
+    ]
 
 
 def stop_processes(procs: list[subprocess.Popen], timeout_s: float = 5.0) -> None:
@@ -92,8 +109,10 @@ def wait_for_controllers(bus: Any, car_ids: list[str], timeout_s: float, procs: 
                 raise UserError(f"a controller process exited with status {dead[0].returncode} before the run started")
             if time.monotonic() > deadline:
                 missing = sorted(set(car_ids) - alive)
-                raise UserError(f"no controller appeared for car(s) {', '.join(missing)} within {timeout_s:.0f} s "
-                                f"(start: python -m services.controller --car {missing[0]})")
+                raise UserError(
+                    f"no controller appeared for car(s) {', '.join(missing)} within {timeout_s:.0f} s "
+                    f"(start: python -m services.controller --car {missing[0]})"
+                )
     finally:
         sub.close()
 
@@ -102,8 +121,11 @@ def format_report(summary: dict, latency_text: str) -> str:
     from services.sim.__main__ import format_summary
 
     lines = [format_summary(summary)]
-    extra = [f"{cid}: watchdog trips {c['watchdog_trips']}, stop commands {c['stop_commands']}, "
-             f"commands applied {c['commands_applied']}" for cid, c in summary["cars"].items()]
+    extra = [
+        f"{cid}: watchdog trips {c['watchdog_trips']}, stop commands {c['stop_commands']}, "
+        f"commands applied {c['commands_applied']}"
+        for cid, c in summary["cars"].items()
+    ]
     lines += extra
     lines.append(f"late steps {summary['late_steps']}, dropped messages {summary['dropped_messages']}")
     lines.append("")
@@ -131,14 +153,21 @@ def run_realtime(cfg: InProcessConfig, args: argparse.Namespace) -> int:
     old = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         with bus_from_args(args, name="sim") as bus:
-            node = SimNode(bus, sc, viz=viz, states="truth" if args.perception == "sim" else "sim",
-                           actuation="actuator" if args.actuator == "dry-run" else "direct")
+            node = SimNode(
+                bus,
+                sc,
+                viz=viz,
+                states="truth" if args.perception == "sim" else "sim",
+                actuation="actuator" if args.actuator == "dry-run" else "direct",
+            )
             node.start()
             if args.perception == "sim":
                 procs.append(spawn(["services.perception", "run", "--source", "sim"], "perception", args))
             if args.actuator == "dry-run":
-                procs += [spawn(["services.actuator_ble", "--car", cid, "--dry-run"], f"actuator-{cid}", args)
-                          for cid in car_ids]
+                procs += [
+                    spawn(["services.actuator_ble", "--car", cid, "--dry-run"], f"actuator-{cid}", args)
+                    for cid in car_ids
+                ]
             if args.controllers == "spawn":
                 procs += spawn_controllers(car_ids, args, sc.sim.cmd_latency_ms)
             announcer = threading.Thread(target=_announce_until, args=(node, stop), daemon=True)

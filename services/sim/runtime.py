@@ -71,8 +71,16 @@ class SimNode:
     """All simulated cars of a scenario, attached to a bus. Drive it with :meth:`step` (tests, with a
     ManualClock) or :meth:`run` (real time)."""
 
-    def __init__(self, bus: Bus, scenario: Scenario, clock: Clock | None = None, viz: Any = None,
-                 viz_hz: float = 20.0, states: str = "sim", actuation: str = "direct") -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        scenario: Scenario,
+        clock: Clock | None = None,
+        viz: Any = None,
+        viz_hz: float = 20.0,
+        states: str = "sim",
+        actuation: str = "direct",
+    ) -> None:
         """``states``: "sim" publishes each car's (effect-laden) state on car/<id>/state; "truth" publishes
         the true pose on car/<id>/truth for a synthetic camera (the perception service then publishes
         the states). ``actuation``: "direct" applies CarCommands; "actuator" applies the ActuatorOutputs
@@ -107,8 +115,12 @@ class SimNode:
         self._last_announce_ns = 0
         self.mismatched_ids = 0
         self.replayed = 0
-        mp = dict(body_radius_m=scenario.vehicle.body_radius_m, goal_m=sim.laps * self.track.length_m,
-                  trapped_window_s=sim.trapped_window_s, trapped_progress_m=sim.trapped_progress_m)
+        mp = dict(
+            body_radius_m=scenario.vehicle.body_radius_m,
+            goal_m=sim.laps * self.track.length_m,
+            trapped_window_s=sim.trapped_window_s,
+            trapped_progress_m=sim.trapped_progress_m,
+        )
         self.cars: dict[str, _Car] = {}
         for c in scenario.cars:
             x, y, th = self.track.station(c.start_s_frac * self.track.length_m, c.start_offset_m)
@@ -129,9 +141,13 @@ class SimNode:
             self._subs.append(self.bus.subscribe(keys.all_car_timings(), self._on_timing))
         self.announce()
         if self.viz is not None:
-            self.viz.log_world(self.track.left, self.track.right, self.track.xy,
-                               [(o.x_m, o.y_m, o.radius_m) for o in self.obstacles],
-                               self.scenario.vehicle.body_radius_m + self.scenario.controller.margin_m)
+            self.viz.log_world(
+                self.track.left,
+                self.track.right,
+                self.track.xy,
+                [(o.x_m, o.y_m, o.radius_m) for o in self.obstacles],
+                self.scenario.vehicle.body_radius_m + self.scenario.controller.margin_m,
+            )
 
     def close(self) -> None:
         for s in self._subs:
@@ -140,7 +156,9 @@ class SimNode:
 
     @property
     def dropped(self) -> int:
-        return self._dec.dropped_total + self._out_dec.dropped_total + self._timing_dec.dropped_total + self.mismatched_ids
+        return (
+            self._dec.dropped_total + self._out_dec.dropped_total + self._timing_dec.dropped_total + self.mismatched_ids
+        )
 
     def announce(self) -> None:
         now = self.clock.now_ns()
@@ -166,8 +184,11 @@ class SimNode:
         if self.actuation == "actuator":
             # The actuator applies commands; here they only feed the metrics (|dv|, QP failures, times).
             with self._lock:
-                car.metrics.command(cmd.v_mps if not cmd.stop else 0.0, cmd.status == "solved",
-                                    (cmd.t_solve_end_ns - cmd.t_solve_start_ns) / 1e3)
+                car.metrics.command(
+                    cmd.v_mps if not cmd.stop else 0.0,
+                    cmd.status == "solved",
+                    (cmd.t_solve_end_ns - cmd.t_solve_start_ns) / 1e3,
+                )
             return
         wd_ns = self.scenario.sim.watchdog_timeout_ms * 1e6
         with self._lock:
@@ -241,8 +262,9 @@ class SimNode:
         positions = [(c.id, c.state.x_m, c.state.y_m) for c in self.cars.values()]
         for car in self.cars.values():
             if not car.metrics.collided:
-                car.metrics.observe(self.t_s, car.state.x_m, car.state.y_m, car.state.v_mps,
-                                    [p for p in positions if p[0] != car.id])
+                car.metrics.observe(
+                    self.t_s, car.state.x_m, car.state.y_m, car.state.v_mps, [p for p in positions if p[0] != car.id]
+                )
         if self.t_s + 1e-9 >= self._next_state_t:
             self._next_state_t += self.state_period_s
             self._acquire(now_ns)
@@ -293,8 +315,9 @@ class SimNode:
         if car.metrics.collided:
             car.state = PlantState(car.state.x_m, car.state.y_m, car.state.theta_rad, 0.0, car.state.delta_rad)
         else:
-            car.state = bicycle_step(car.state, car.v_cmd, car.delta_cmd, (t1 - t0) / 1e9,
-                                     self.scenario.vehicle, self.plant)
+            car.state = bicycle_step(
+                car.state, car.v_cmd, car.delta_cmd, (t1 - t0) / 1e9, self.scenario.vehicle, self.plant
+            )
 
     def _acquire(self, now_ns: int) -> None:
         """Sample every car's state as a camera would and queue it for publication after the delay.
@@ -305,9 +328,23 @@ class SimNode:
                 s = car.state
                 car.seq += 1
                 omega = s.v_mps * math.tan(s.delta_rad) / self.scenario.vehicle.wheelbase_m
-                car.outbox.append((now_ns, CarState(
-                    car_id=car.id, seq=car.seq, x_m=s.x_m, y_m=s.y_m, theta_rad=s.theta_rad, v_mps=s.v_mps,
-                    omega_radps=omega, t_acquired_ns=now_ns, t_processed_ns=now_ns, source="sim")))
+                car.outbox.append(
+                    (
+                        now_ns,
+                        CarState(
+                            car_id=car.id,
+                            seq=car.seq,
+                            x_m=s.x_m,
+                            y_m=s.y_m,
+                            theta_rad=s.theta_rad,
+                            v_mps=s.v_mps,
+                            omega_radps=omega,
+                            t_acquired_ns=now_ns,
+                            t_processed_ns=now_ns,
+                            source="sim",
+                        ),
+                    )
+                )
             return
         delay_ns = int(sim.state_delay_ms * 1e6)
         for car in self.cars.values():
@@ -334,8 +371,18 @@ class SimNode:
             if drop:
                 continue
             omega = s.v_mps * math.tan(s.delta_rad) / self.scenario.vehicle.wheelbase_m
-            st = CarState(car_id=car.id, seq=car.seq, x_m=x, y_m=y, theta_rad=th, v_mps=s.v_mps, omega_radps=omega,
-                          t_acquired_ns=now_ns, t_processed_ns=now_ns + delay_ns, source="sim")
+            st = CarState(
+                car_id=car.id,
+                seq=car.seq,
+                x_m=x,
+                y_m=y,
+                theta_rad=th,
+                v_mps=s.v_mps,
+                omega_radps=omega,
+                t_acquired_ns=now_ns,
+                t_processed_ns=now_ns + delay_ns,
+                source="sim",
+            )
             car.outbox.append((now_ns + delay_ns, st))
 
     def _flush_states(self) -> None:
@@ -366,9 +413,18 @@ class SimNode:
                 continue
             cmd, rec = car.viz_last
             car.viz_last = None
-            self.viz.log_control(t, car.id, cmd.v_mps, cmd.v_nom_mps, cmd.omega_radps, cmd.omega_nom_radps,
-                                 cmd.h_min if cmd.h_min is not None else float("nan"), cmd.slack, cmd.status,
-                                 np.array(cmd.active_xy, dtype=float).reshape(-1, 2))
+            self.viz.log_control(
+                t,
+                car.id,
+                cmd.v_mps,
+                cmd.v_nom_mps,
+                cmd.omega_radps,
+                cmd.omega_nom_radps,
+                cmd.h_min if cmd.h_min is not None else float("nan"),
+                cmd.slack,
+                cmd.status,
+                np.array(cmd.active_xy, dtype=float).reshape(-1, 2),
+            )
             self.viz.log_latency(t, f"{car.id} total loop", (rec.t_cmd_applied_ns - rec.t_state_acquired_ns) / 1e6)
             self.viz.log_latency(t, f"{car.id} state age", (rec.t_solve_start_ns - rec.t_state_acquired_ns) / 1e6)
             self.viz.log_latency(t, f"{car.id} QP solution", (rec.t_solve_end_ns - rec.t_solve_start_ns) / 1e6)
@@ -398,8 +454,11 @@ class SimNode:
         cars = {}
         for cid, car in self.cars.items():
             d = car.metrics.summary()
-            d.update(watchdog_trips=car.watchdog_trips + car.watchdog_trips_actuator,
-                     commands_applied=car.commands_applied, stop_commands=car.stop_commands)
+            d.update(
+                watchdog_trips=car.watchdog_trips + car.watchdog_trips_actuator,
+                commands_applied=car.commands_applied,
+                stop_commands=car.stop_commands,
+            )
             cars[cid] = d
         return {
             "scenario": self.scenario.name,

@@ -7,9 +7,8 @@ in a worker process or on a Dask worker). ``SimEvaluator`` wraps the real simula
 
 from __future__ import annotations
 
-import importlib
-
 import dataclasses
+import importlib
 import math
 import time
 from collections.abc import Callable, Mapping
