@@ -11,7 +11,13 @@ and without lag compensation.
 Targets: <= 3 ms per 1080p frame for one car with ROI tracking (thesis, Table 7.1: 27.39 ms image
 processing), <= 1 cm median position error and <= 3 deg median heading error.
 
-    python benchmarks/bench_perception.py [--json PATH] [--frames N] [--strict]
+Service cases (``--cases service`` or ``all``): the ``run --source sim`` node (PerceptionNode over an
+in-memory bus, real clock, its own 30 Hz loop) on the lab scenario with 1 and 2 cars at 1280x720 while a
+thread publishes the truth at 100 Hz like the simulator: render ms (synthetic frame), processing ms
+(pipeline + encode + publish), frame ready - capture ms, and the accuracy of the published states
+against the truth at their capture time.
+
+    python benchmarks/bench_perception.py [--json PATH] [--frames N] [--cases all|core|service] [--strict]
 """
 
 from __future__ import annotations
@@ -136,16 +142,103 @@ def run_thesis_heading(n_frames: int, seed: int) -> dict:
     return out
 
 
+def run_service_case(n_cars: int, n_frames: int, seed: int, width: int = 1280, height: int = 720) -> dict:
+    """The sim-source service node in real time: truth at 100 Hz from a thread, the node's own loop."""
+    import threading
+
+    from common import keys
+    from common.bus import InMemoryHub
+    from common.config import load_scenario, to_json
+    from common.geometry import build_track
+    from common.messages import CarState, Decoder, ScenarioAnnouncement, encode
+    from services.perception.service import PerceptionNode, PerceptionServiceConfig, SourceSpec, run_perception
+    from services.sim.__main__ import with_cars
+
+    sc = load_scenario("lab")
+    sc = with_cars(sc, n_cars) if n_cars > 1 else sc
+    track = build_track(sc.track)
+    speed = 0.4
+    hub = InMemoryHub()
+    sim_bus = hub.bus("sim")
+    cfg = PerceptionServiceConfig(SourceSpec("sim"), width_px=width, height_px=height, seed=seed,
+                                  status_period_s=3600.0, window=n_frames + 10)
+    node = PerceptionNode(hub.bus("perception"), cfg)
+    node.start()
+    sim_bus.publish(keys.world_scenario(),
+                    encode(ScenarioAnnouncement(scenario_json=to_json(sc), t_published_ns=time.time_ns())))
+    truth: dict[tuple[str, int], tuple[float, float, float]] = {}
+    got: list[CarState] = []
+    dec = Decoder(CarState)
+    sim_bus.subscribe(keys.all_car_states(), lambda k, p: got.append(dec.decode(p)))  # type: ignore[arg-type]
+    stop = threading.Event()
+
+    def publish_truth() -> None:
+        t0 = time.monotonic()
+        k = 0
+        while not stop.is_set():
+            t = time.monotonic() - t0
+            t_ns = time.time_ns()
+            for car in sc.cars:
+                s = car.start_s_frac * track.length_m + speed * t
+                x, y, th = track.station(s)
+                truth[(car.id, t_ns)] = (x, y, th)
+                st = CarState(car_id=car.id, seq=k, x_m=x, y_m=y, theta_rad=th, v_mps=speed,
+                              omega_radps=speed * track.curvature_at(s), t_acquired_ns=t_ns, t_processed_ns=t_ns,
+                              source="sim")
+                sim_bus.publish(keys.car_truth(car.id), encode(st))
+            k += 1
+            stop.wait(max(0.0, t0 + k * 0.01 - time.monotonic()))
+
+    th_ = threading.Thread(target=publish_truth, daemon=True)
+    th_.start()
+    time.sleep(0.05)
+    run_perception(node, threading.Event(), duration_s=n_frames / FPS)
+    stop.set()
+    th_.join(2)
+    node.close()
+    pos = [math.hypot(s.x_m - truth[(s.car_id, s.t_acquired_ns)][0], s.y_m - truth[(s.car_id, s.t_acquired_ns)][1])
+           * 1e3 for s in got]
+    head = [abs(math.degrees(_wrap(s.theta_rad - truth[(s.car_id, s.t_acquired_ns)][2]))) for s in got]
+    t = node.timing_summary()
+    return {
+        "width_px": width, "height_px": height, "n_cars": n_cars, "frames": node.counters.frames,
+        "states": len(got), "lost": dict(node.counters.lost),
+        "render_ms": t["render_ms"], "processing_ms": t["processing_ms"], "frame_ready_minus_capture_ms":
+        t["acquisition_ms"], "position_error_mm": _stats(pos), "heading_error_deg": _stats(head),
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, help="write results as JSON")
     ap.add_argument("--frames", type=int, default=150, help="frames per case (default 150 = 5 s at 30 fps)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--strict", action="store_true", help="exit 1 if a target is missed")
+    ap.add_argument("--cases", choices=("all", "core", "service"), default="all",
+                    help="core: pipeline sweep; service: the run --source sim node (default all)")
     args = ap.parse_args()
     if args.frames < 10:
         ap.error("--frames must be >= 10")
     t_start = time.perf_counter()
+    service = []
+    if args.cases in ("all", "service"):
+        for n in (1, 2):
+            c = run_service_case(n, args.frames, args.seed)
+            service.append(c)
+            r, p, a = c["render_ms"], c["processing_ms"], c["frame_ready_minus_capture_ms"]
+            print(
+                f"service 1280x720 {n} car(s): {c['frames']} frames, {c['states']} states, lost {c['lost']} | "
+                f"render {r['median']:.2f} ms (p95 {r['p95']:.2f}), processing {p['median']:.2f} ms "
+                f"(p95 {p['p95']:.2f}), frame ready - capture {a['median']:.2f} ms (p95 {a['p95']:.2f}) | "
+                f"pos med {c['position_error_mm']['median']:.2f} mm max {c['position_error_mm']['max']:.2f}, "
+                f"head med {c['heading_error_deg']['median']:.2f} deg max {c['heading_error_deg']['max']:.2f}",
+                flush=True,
+            )
+    if args.cases == "service":
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps({"benchmark": "perception", "service": service}, indent=2) + "\n")
+        return 0
     cases = []
     for w, h in RESOLUTIONS:
         for n in (1, 4):
@@ -198,6 +291,7 @@ def main() -> int:
         "render": {"noise_sigma_dn": RenderConfig().noise_sigma_dn, "exposure_s": RenderConfig().exposure_s},
         "cases": cases,
         "heading_methods_1080p": heading,
+        "service": service,
         "targets": targets,
         "thesis_processing_ms": THESIS_PROCESSING_MS,
         "speedup_vs_thesis": speedup,

@@ -191,6 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--surrogate", choices=["floor", "feasible", "all"], default="floor", help="tuner GRBF targets"
     )
     ap.add_argument("--scenario", help="use the simulator on this scenario instead of the synthetic cases")
+    ap.add_argument("--params", default=None, help="parameters to tune with --scenario (default alpha_p,alpha_q,w_v)")
     ap.add_argument(
         "--executor", default="inline", help="inline (default) | process | thread | dask://HOST:PORT"
     )
@@ -199,6 +200,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     space = builtin_space()
     cases: dict[str, Evaluator]
     if a.scenario:
+        space = builtin_space([n.strip() for n in (a.params or "alpha_p,alpha_q,w_v").split(",")])
         try:
             check_simulator_available()
         except SimulatorUnavailable as e:

@@ -75,7 +75,8 @@ class LatencyTable:
     def summary(self) -> dict[str, dict[str, float]]:
         """{row: {median_ms, p95_ms, p99_ms, n}} for every row with samples."""
         out: dict[str, dict[str, float]] = {}
-        for name, vals in list(self.extra_ms.items()) + list(self.samples_ms.items()):
+        ordered = [(n, self.samples_ms[n]) for n, _, _ in ROWS if n in self.samples_ms]
+        for name, vals in list(self.extra_ms.items()) + ordered:
             if not vals:
                 continue
             a = np.asarray(vals)

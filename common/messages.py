@@ -201,7 +201,7 @@ class ControllerStatus(_Message, frozen=True, tag=True, kw_only=True):
     schema_version: int = SCHEMA_VERSION
 
 
-Message = CarState | CarCommand | TimingRecord | ScenarioAnnouncement | ControllerStatus
+Message = CarState | CarCommand | TimingRecord | ActuatorOutput | ScenarioAnnouncement | ControllerStatus
 MESSAGE_TYPES: tuple[type[_Message], ...] = (
     CarState,
     CarCommand,

@@ -169,15 +169,15 @@ def test_corrupt_calibration_file_names_key(tmp_path: Path, capsys) -> None:
     assert "outside H 0..179" in capsys.readouterr().err
 
 
-def test_run_not_wired_and_no_traceback(tmp_path: Path) -> None:
+def test_run_bad_source_and_missing_image_are_clear_errors_without_traceback(tmp_path: Path) -> None:
     r = subprocess.run(
-        [sys.executable, "-m", "services.perception", "run", "--source", "sim"],
+        [sys.executable, "-m", "services.perception", "run", "--source", str(tmp_path / "missing.avi")],
         cwd=REPO,
         capture_output=True,
         text=True,
         timeout=60,
     )
-    assert r.returncode == 2 and "run: not wired yet" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "no such video file" in r.stderr and "Traceback" not in r.stderr
     r = subprocess.run(
         [sys.executable, "-m", "services.perception", "calibrate", "--image", str(tmp_path / "x.png")]
         + ["--car", "1", "--roi", "0,0,4,4", "--calibration", str(tmp_path / "c.json")],

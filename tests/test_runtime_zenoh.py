@@ -272,3 +272,63 @@ def test_controller_publishes_stop_when_the_state_stream_stops():
         finally:
             ctrl.send_signal(signal.SIGINT)
             assert ctrl.wait(10) == 0
+
+
+@pytest.mark.timeout(90)
+def test_actuator_dry_run_closes_the_loop_through_the_ble_bridge_and_firmware_core(tmp_path):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    s_json = tmp_path / "s.json"
+    sim = py("-m", "services.sim", "--cars", "1", "--duration", "5", "--actuator", "dry-run", "--listen", ep,
+             "--connect", ep, "--summary", str(s_json), "--quiet", stderr=subprocess.PIPE, text=True)
+    _, err = sim.communicate(timeout=80)
+    assert sim.returncode == 0, err
+    s = json.loads(s_json.read_text())
+    c = s["cars"]["car1"]
+    assert not s["collided_any"] and c["progress"] > 0.12 and c["watchdog_trips"] == 0
+    ble = s["latency"]["BLE communication"]
+    assert ble["n"] > 200 and 0.0 <= ble["median_ms"] < 20.0
+    assert s["latency"]["total loop"]["median_ms"] < 20.0
+
+
+@pytest.mark.timeout(30)
+def test_serve_scenario_announces_until_interrupted():
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    got: list[ScenarioAnnouncement] = []
+    dec = Decoder(ScenarioAnnouncement)
+    with test_bus(port, "test") as bus:
+        bus.subscribe(keys.world_scenario(), lambda k, p: (m := dec.decode(p)) and got.append(m))
+        srv = py("-m", "services.sim", "--serve-scenario", "--scenario", "follow", "--listen", ep, "--connect", ep,
+                 "--quiet")
+        try:
+            end = time.monotonic() + 15
+            while len(got) < 2 and time.monotonic() < end:
+                time.sleep(0.05)
+        finally:
+            srv.send_signal(signal.SIGINT)
+            assert srv.wait(10) == 0
+    assert len(got) >= 2
+    from common.config import from_json
+
+    assert [c.id for c in from_json(got[-1].scenario_json).cars] == ["leader", "follower"]
+
+
+@pytest.mark.timeout(120)
+def test_camera_loop_sim_perception_controller_completes_lab(tmp_path):
+    """sim (true poses) -> synthetic camera + perception -> controller -> sim, all over Zenoh."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    s_json = tmp_path / "s.json"
+    sim = py("-m", "services.sim", "--scenario", "lab", "--perception", "sim", "--listen", ep, "--connect", ep,
+             "--summary", str(s_json), "--quiet", stderr=subprocess.PIPE, text=True)
+    _, err = sim.communicate(timeout=110)
+    assert sim.returncode == 0, err
+    s = json.loads(s_json.read_text())
+    c = s["cars"]["car1"]
+    assert c["completed"] and not s["collided_any"], c
+    lat = s["latency"]
+    # The camera rows come from real measurements: rendering (acquisition) and detection (processing).
+    assert lat["image acquisition"]["n"] > 300 and 0.1 < lat["image acquisition"]["median_ms"] < 40
+    assert 0.05 < lat["image processing"]["median_ms"] < 20
+    assert 20.0 < s["loop_rate_hz"] < 40.0  # the camera's 30 Hz sets the loop rate

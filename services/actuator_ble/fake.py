@@ -8,6 +8,13 @@ telemetry is notified on TX. A FakeAirspace holds the cars and hands out bleak b
     client = BleakClient(device, backend=air.client_backend())
     device = await BleakScanner.find_device_by_name("up2s-car-3", backend=air.scanner_backend())
 
+Delivery timing: by default a written frame reaches the core inside write_gatt_char (before the
+write returns). With delivery_delay_s set, write_gatt_char returns as soon as the packet is "handed
+to the stack" (as a real write without response does) and the core decodes it delivery_delay_s
+later on the event loop (0: on the next loop iteration), in write order; a host-initiated
+disconnect delivers what is still in the air first, a dropped link loses it. on_frame(WireFrame)
+observes every frame the core decoded; WireFrame.t_ns is its wall-clock stamp from clock_ns.
+
 If the host build of the core is missing, constructing a FakeCar raises CoreLibraryMissing
 with the build command.
 """
@@ -16,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -48,6 +56,7 @@ class WireFrame:
     char_uuid: str
     response: bool
     result: Result
+    t_ns: int = 0  # wall clock (FakeCar.clock_ns) when the core decoded the frame
 
 
 class FakeCar:
@@ -61,16 +70,27 @@ class FakeCar:
         *,
         lib: CoreLibrary | None = None,
         clock_ms: Callable[[], int] = monotonic_ms,
+        clock_ns: Callable[[], int] = time.time_ns,
         write_delay_s: float = 0.0,
+        delivery_delay_s: float | None = None,
         battery_mv: int = 3900,
         watchdog_timeout_ms: int | None = None,
         **actuation_overrides: int,
     ) -> None:
+        """clock_ms: the car's millis(); clock_ns: wall clock for WireFrame.t_ns; write_delay_s:
+        how long write_gatt_char blocks; delivery_delay_s: see the module docstring."""
+        if delivery_delay_s is not None and not delivery_delay_s >= 0.0:
+            raise ValueError(f"delivery_delay_s must be >= 0 or None, got {delivery_delay_s!r}")
         self.address = address
         self.name = name
         self.car_id = car_id
         self.clock_ms = clock_ms
+        self.clock_ns = clock_ns
         self.write_delay_s = write_delay_s
+        self.delivery_delay_s = delivery_delay_s
+        self.on_frame: Callable[[WireFrame], None] | None = None
+        self.frames_lost_in_air = 0
+        self._air: deque[tuple[float, FakeCarClient, str, bytes, bool]] = deque()
         self.battery_mv = battery_mv
         self.lib = lib if lib is not None else load_core()
         cfg = self.lib.car_config(car_id, watchdog_timeout_ms=watchdog_timeout_ms, **actuation_overrides)
@@ -95,6 +115,8 @@ class FakeCar:
         """Simulate losing the link (supervision timeout): the firmware sees a disconnect, the
         client gets its disconnected callback, the car advertises again."""
         client = self._client
+        self.frames_lost_in_air += len(self._air)
+        self._air.clear()
         self._detach()
         if client is not None:
             client._lost_link()
@@ -161,8 +183,38 @@ class FakeCar:
     def _receive(self, char_uuid: str, data: bytes, response: bool) -> Result:
         now = self.clock_ms()
         result = self.core.on_frame(data, now) if char_uuid == NUS_RX_CHAR_UUID else Result.NOT_CONNECTED
-        self.frames.append(WireFrame(now, bytes(data), char_uuid, response, result))
+        frame = WireFrame(now, bytes(data), char_uuid, response, result, self.clock_ns())
+        self.frames.append(frame)
+        if self.on_frame is not None:
+            self.on_frame(frame)
         return result
+
+    def _send_in_air(self, client: FakeCarClient, char_uuid: str, data: bytes, response: bool) -> None:
+        """Queue a frame for delivery after delivery_delay_s (FIFO: one delay for every frame)."""
+        assert self.delivery_delay_s is not None
+        loop = asyncio.get_running_loop()
+        due = loop.time() + self.delivery_delay_s
+        self._air.append((due, client, char_uuid, data, response))
+        if self.delivery_delay_s == 0.0:
+            loop.call_soon(self._deliver_due)
+        else:
+            loop.call_at(due, self._deliver_due)
+
+    def _deliver_due(self) -> None:
+        now = asyncio.get_running_loop().time()
+        while self._air and self._air[0][0] <= now:
+            self._deliver(*self._air.popleft()[1:])
+
+    def _flush_air(self) -> None:
+        """Deliver every frame still in the air (host-initiated disconnect)."""
+        while self._air:
+            self._deliver(*self._air.popleft()[1:])
+
+    def _deliver(self, client: FakeCarClient, char_uuid: str, data: bytes, response: bool) -> None:
+        if client is not self._client:  # the link it was sent on is gone
+            self.frames_lost_in_air += 1
+            return
+        self._receive(char_uuid, data, response)
 
 
 class FakeAirspace:
@@ -275,6 +327,7 @@ class FakeCarClient(BaseBleakClient):
 
     async def disconnect(self) -> None:
         if self._connected:
+            self._car._flush_air()  # queued packets go out before the link is terminated
             self._connected = False
             self._notify_callbacks.clear()
             self._car._detach()
@@ -309,7 +362,10 @@ class FakeCarClient(BaseBleakClient):
             await asyncio.sleep(self._car.write_delay_s)
         if not self._connected:  # link dropped while the packet was in flight
             raise BleakError("Not connected")
-        self._car._receive(characteristic.uuid, payload, response)
+        if self._car.delivery_delay_s is None:
+            self._car._receive(characteristic.uuid, payload, response)
+        else:
+            self._car._send_in_air(self, characteristic.uuid, payload, response)
 
     async def write_gatt_descriptor(self, descriptor: BleakGATTDescriptor, data: SizedBuffer) -> None:
         raise BleakError("fake car: descriptors are not writable")

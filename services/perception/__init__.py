@@ -1,8 +1,8 @@
 """Overhead-camera perception (issue 4): synthetic camera, colour-marker detection, state estimation.
 
-Pure core, no bus imports. The service calls ``PerceptionPipeline(cars, camera).process(frame, t_s)``
-per frame and publishes ``FrameResult.estimates`` (valid ones); ``python -m services.perception`` is
-the CLI (``calibrate``; ``run`` is wired by the service layer).
+Pure core, no bus imports. The service (``service.py``, the only module that talks to the bus) calls
+``PerceptionPipeline(cars, camera).process(frame, t_s)`` per frame and publishes the cars detected in it;
+``python -m services.perception`` is the CLI (``calibrate``, and ``run`` for the service).
 """
 
 from .calibrate import CalibrationError, CalibrationFile, derive_hsv_range, load_calibration, save_calibration

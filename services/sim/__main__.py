@@ -89,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rt.add_argument("--log-dir", type=Path, default=None, help="write spawned processes' logs here")
     rt.add_argument(
+        "--serve-scenario",
+        action="store_true",
+        help="lab mode: only serve the scenario on the bus (real cars: perception, controllers and BLE bridges "
+        "do the rest) until Ctrl-C",
+    )
+    rt.add_argument(
         "--perception",
         choices=["off", "sim"],
         default="off",
@@ -224,6 +230,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         cfg = resolve(args)
+        if args.serve_scenario:
+            from services.sim.realtime import serve_scenario
+
+            return serve_scenario(cfg, args)
         if not args.inprocess:
             from services.sim.realtime import run_realtime
 

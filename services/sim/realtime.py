@@ -214,3 +214,26 @@ def _one_lap_s(sc: Any) -> float:
     from services.sim.core import default_duration_s
 
     return default_duration_s(sc, build_track(sc.track))
+
+
+def serve_scenario(cfg: InProcessConfig, args: argparse.Namespace) -> int:
+    """Publish the scenario every 0.5 s until Ctrl-C / SIGTERM (the lab: no simulated plant)."""
+    from common.config import to_json
+    from common.messages import ScenarioAnnouncement, encode
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    payload = to_json(cfg.scenario)
+    with bus_from_args(args, name="scenario") as bus:
+        if not cfg.quiet:
+            cars = ", ".join(c.id for c in cfg.scenario.cars)
+            print(f"serving scenario '{cfg.scenario.name}' ({cars}); Ctrl-C to stop", flush=True)
+        try:
+            while True:
+                msg = ScenarioAnnouncement(scenario_json=payload, t_published_ns=time.time_ns())
+                bus.publish(keys.world_scenario(), encode(msg))
+                if stop.wait(0.5):
+                    break
+        except KeyboardInterrupt:
+            pass
+    return 0

@@ -26,6 +26,8 @@ from services.tuner.evaluator import (
 from services.tuner.runner import EvaluationError, TuneInterrupted, make_executor
 from services.tuner.search import SearchParams
 from services.tuner.space import DEFAULT_PARAM_NAMES, ParamSpace, SpaceError, builtin_space, load_space
+
+SIM_PARAM_NAMES: tuple[str, ...] = ("alpha_p", "alpha_q", "w_v")
 from services.tuner.svm import KernelParams
 from services.tuner.tune import TuneConfig, tune
 
@@ -85,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--params",
-        help="comma-separated parameters to tune, in order (default: alpha_p,alpha_q, or all in --space)",
+        help="comma-separated parameters to tune, in order (default: alpha_p,alpha_q,w_v; "
+        "alpha_p,alpha_q with --synthetic; or all in --space)",
     )
     p.add_argument("--sampler", choices=["lhs", "random"], default="lhs", help="initial/refinement sampling")
     p.add_argument("--n-init", type=int, default=60, help="initial parameter sets (default 60)")
@@ -138,7 +141,10 @@ def parse_args(argv: Sequence[str] | None = None) -> CliConfig:
     a = parser.parse_args(argv)
     names = None if a.params is None else [n.strip() for n in a.params.split(",") if n.strip()]
     try:
-        space = load_space(a.space, names) if a.space else builtin_space(names or DEFAULT_PARAM_NAMES)
+        # The simulator tune adds W_v to the thesis' (p, q): measured on lab, (p, q) alone barely moves the
+        # score and the tuned pair won 3 of 10 held-out layouts, (p, q, W_v) won all 10 (README).
+        default_names = DEFAULT_PARAM_NAMES if a.synthetic else SIM_PARAM_NAMES
+        space = load_space(a.space, names) if a.space else builtin_space(names or default_names)
         cfg = TuneConfig(
             out_dir=a.out,
             n_init=a.n_init,
