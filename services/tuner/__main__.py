@@ -26,10 +26,10 @@ from services.tuner.evaluator import (
 from services.tuner.runner import EvaluationError, TuneInterrupted, make_executor
 from services.tuner.search import SearchParams
 from services.tuner.space import DEFAULT_PARAM_NAMES, ParamSpace, SpaceError, builtin_space, load_space
-
-SIM_PARAM_NAMES: tuple[str, ...] = ("alpha_p", "alpha_q", "w_v")
 from services.tuner.svm import KernelParams
 from services.tuner.tune import TuneConfig, tune
+
+SIM_PARAM_NAMES: tuple[str, ...] = ("alpha_p", "alpha_q", "w_v")
 
 EXIT_BAD_INPUT = 2
 EXIT_NO_FEASIBLE = 3
