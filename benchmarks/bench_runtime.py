@@ -7,7 +7,8 @@
 2. Loop capacity: ``python -m services.sim --cars N`` (one controller process per car) at 100 Hz for
    N = 1, 4, 8 on this 2-core machine: achieved loop rate, cycles closed within one 10 ms step (from
    the timing records on the bus), late sim steps, CPU use of the whole process tree. Target: 4 cars at
-   100 Hz with >= 99 % of cycles on time.
+   100 Hz with >= 99 % of cycles on time (a cycle is on time when the command for a state is applied
+   within one 10 ms step of its acquisition, and the sim itself falls behind on at most 1 % of steps).
 3. Delay compensation on ``lab`` with 60 ms state age and heading from consecutive positions (the
    thesis' camera), through the real service logic on the deterministic in-memory bus: with and
    without prediction, side by side.
@@ -237,7 +238,7 @@ def main() -> int:
         "state_to_command_median<=1ms": lat["median_ms"] <= 1.0,
         "state_to_command_p99<=5ms": lat["p99_ms"] <= 5.0,
         "4cars_100Hz_99pct_on_time": bool(
-            four and four["cycles_within_one_step_pct"] >= 99.0 and four["loop_rate_hz"] >= 99.0
+            four and four["cycles_within_one_step_pct"] >= 99.0 and four["late_steps"] <= 0.01 * four["sim_steps"]
         ),
         "compensated_collision_free": not dc["compensated"]["collided"],
     }
