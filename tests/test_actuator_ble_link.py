@@ -7,17 +7,17 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
+from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
 import pytest
-from _firmware_build import ensure_core_library
+from _helpers import run, wait_until
 from bleak.backends.device import BLEDevice
 
 from common.protocol import NUS_RX_CHAR_UUID, NUS_TX_CHAR_UUID, CarState, DriveCommand, decode_command
 from common.timing import WallClock
-from services.actuator_ble.core_ffi import MOTOR_FORWARD, CoreLibrary, load_core
+from services.actuator_ble.core_ffi import MOTOR_FORWARD, CoreLibrary
 from services.actuator_ble.fake import FakeAirspace, FakeCar
 from services.actuator_ble.link import (
     BackoffParams,
@@ -35,29 +35,6 @@ ADDRESS = "C0:FF:EE:00:00:03"
 NAME = "up2s-car-3"
 
 
-@pytest.fixture(scope="session")
-def core() -> CoreLibrary:
-    try:
-        return load_core(ensure_core_library(timeout_s=120.0))
-    except RuntimeError as e:
-        pytest.fail(f"cannot build the firmware core: {e}")
-
-
-def run(coro: Coroutine[Any, Any, None], timeout_s: float = 4.0) -> None:
-    async def bounded() -> None:
-        async with asyncio.timeout(timeout_s):
-            await coro
-
-    asyncio.run(bounded())
-
-
-async def wait_until(pred: Callable[[], bool], timeout_s: float = 2.0, what: str = "condition") -> None:
-    try:
-        async with asyncio.timeout(timeout_s):
-            while not pred():
-                await asyncio.sleep(0.002)
-    except TimeoutError:
-        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}") from None
 
 
 def make_car(core: CoreLibrary, **kw: Any) -> FakeCar:

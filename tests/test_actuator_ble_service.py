@@ -12,20 +12,19 @@ import asyncio
 import math
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Coroutine
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import pytest
-from _firmware_build import ensure_core_library
+from _helpers import free_port, run, wait_until
 
 from common import keys
 from common.bus import Bus, InMemoryHub, open_bus
@@ -47,7 +46,7 @@ from services.actuator_ble.convert import (
 from services.actuator_ble.core_ffi import MOTOR_BRAKE as C_BRAKE
 from services.actuator_ble.core_ffi import MOTOR_FORWARD as C_FORWARD
 from services.actuator_ble.core_ffi import MOTOR_REVERSE as C_REVERSE
-from services.actuator_ble.core_ffi import CoreLibrary, load_core
+from services.actuator_ble.core_ffi import CoreLibrary
 from services.actuator_ble.dryrun import DryRunCar, DryRunParams, model_from_config
 from services.actuator_ble.fake import FakeAirspace, FakeCar
 from services.actuator_ble.link import BackoffParams, BleakBackends, LinkParams
@@ -59,29 +58,6 @@ CAR = "car3"
 TICK_US = 20000 / 16384  # one servo duty tick [us]
 
 
-@pytest.fixture(scope="session")
-def core() -> CoreLibrary:
-    try:
-        return load_core(ensure_core_library(timeout_s=120.0))
-    except RuntimeError as e:
-        pytest.fail(f"cannot build the firmware core: {e}")
-
-
-def run(coro: Coroutine[Any, Any, None], timeout_s: float = 8.0) -> None:
-    async def bounded() -> None:
-        async with asyncio.timeout(timeout_s):
-            await coro
-
-    asyncio.run(bounded())
-
-
-async def wait_until(pred: Callable[[], bool], timeout_s: float = 2.0, what: str = "condition") -> None:
-    try:
-        async with asyncio.timeout(timeout_s):
-            while not pred():
-                await asyncio.sleep(0.001)
-    except TimeoutError:
-        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}") from None
 
 
 def command(seq: int, v: float = 0.0, delta: float = 0.0, *, stop: bool = False, car_id: str = CAR,
@@ -583,12 +559,6 @@ def test_tools_trim_correction() -> None:
 
 
 # --------------------------------------------------------------------------------------------- Zenoh
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.zenoh

@@ -11,7 +11,6 @@ import json
 import os
 import queue
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from _helpers import free_port
 
 from common import keys
 from common.bus import (
@@ -39,12 +39,6 @@ from common.messages import CarCommand, CarState, ControllerStatus, Decoder, enc
 
 REPO = Path(__file__).resolve().parents[1]
 zenoh_test = [pytest.mark.zenoh, pytest.mark.timeout(10)]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def loopback() -> str:

@@ -13,7 +13,6 @@ import queue
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +21,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from _helpers import free_port
 
 from common import keys
 from common.bus import BusConfigError, ZenohBus, make_zenoh_config, open_bus
@@ -29,12 +29,6 @@ from common.bus import BusConfigError, ZenohBus, make_zenoh_config, open_bus
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy" / "zenoh"
 BANNER = re.compile(r"^up2speed router ([0-9a-f]+): listening on (.*) \((.*)\)$")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_until(cond: Callable[[], bool], timeout_s: float, step_s: float = 0.01) -> bool:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -13,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _helpers import free_port
 
 from common import keys
 from common.bus import open_bus
@@ -22,12 +22,6 @@ from common.messages import CarCommand, CarState, Decoder, ScenarioAnnouncement,
 pytestmark = pytest.mark.zenoh
 REPO = Path(__file__).resolve().parent.parent
 ROWS = ("image processing", "state transport", "QP solution", "command transport", "total loop", "state age at solve")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def py(*args: str, **kw) -> subprocess.Popen:
