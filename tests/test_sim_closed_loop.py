@@ -152,3 +152,10 @@ def test_k_reference_omega_nominal_tracks_better():
     zero = car(run("lab", "controller.omega_nominal=zero"))
     ref = car(run("lab", "controller.omega_nominal=reference"))
     assert ref["mean_abs_cte_m"] < 0.85 * zero["mean_abs_cte_m"]
+
+
+@pytest.mark.parametrize("follower", ["pure_pursuit", "stanley"])
+def test_both_path_followers_drive_a_lap_behind_the_lookahead_barrier(follower):
+    c = car(run("lab", "controller.mode=lookahead", f"controller.follower={follower}"))
+    assert c["completed"] and not c["collided"]
+    assert c["mean_abs_cte_m"] < 0.06  # they track the path between obstacles, not just survive
