@@ -285,12 +285,6 @@ def place_obstacles(track: Track, obstacles: list[ObstacleConfig]) -> list[Circl
     return out
 
 
-def boundary_clearance(track: Track, x: float, y: float, hint: int | None = None) -> float:
-    """Distance (m) from (x, y) to the nearer track boundary; negative when outside the lane."""
-    pr = track.project(x, y, hint)
-    return track.lane_width_m / 2 - abs(pr.lateral_m)
-
-
 def random_obstacle_layout(
     scenario: Scenario, n: int, seed: int, radius_m: float | None = None, max_tries: int = 10000
 ) -> list[ObstacleConfig]:

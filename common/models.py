@@ -13,20 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-import numpy as np
-
 from common.config import VehicleParams
-
-
-def unicycle_f(state: np.ndarray) -> np.ndarray:
-    """Drift f(x) = 0 of the unicycle; state (3,) = (x, y, theta)."""
-    return np.zeros(3)
-
-
-def unicycle_g(state: np.ndarray) -> np.ndarray:
-    """Input matrix g(x), shape (3, 2): x' = g(x) u with u = (v, omega)."""
-    th = state[2]
-    return np.array([[math.cos(th), 0.0], [math.sin(th), 0.0], [0.0, 1.0]])
 
 
 def steering_from_omega(v_mps: float, omega_radps: float, wheelbase_m: float, delta_max_rad: float) -> float:
@@ -51,11 +38,6 @@ class PlantState:
     theta_rad: float
     v_mps: float = 0.0
     delta_rad: float = 0.0
-
-
-def yaw_rate(state: PlantState, wheelbase_m: float) -> float:
-    """theta' = v tan(delta) / L (rad/s)."""
-    return state.v_mps * math.tan(state.delta_rad) / wheelbase_m
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from common.config import ConfigError, Scenario, from_json
 from common.geometry import build_track, place_obstacles
 from common.messages import CarCommand, CarState, ControllerStatus, Decoder, ScenarioAnnouncement, encode
 from common.timing import Clock, WallClock
-from services.controller.core import Neighbour, Observation, SafetyController
+from services.controller.core import ControlResult, Neighbour, Observation, SafetyController
 from services.controller.predict import SentCommand, predict_neighbour, predict_pose
 
 log = logging.getLogger("services.controller")
@@ -78,6 +78,7 @@ class ControllerNode:
         self.errors: list[str] = []
         self._subs: list[Subscription] = []
         self._token: LivelinessToken | None = None
+        self.last_result: ControlResult | None = None
 
     # --------------------------------------------------------------------------------------- lifecycle
     def start(self) -> None:

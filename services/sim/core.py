@@ -21,7 +21,7 @@ from common.models import PlantParams, PlantState, bicycle_step
 from services.controller.core import ControlResult, Neighbour, Observation, SafetyController
 from services.sim.metrics import CarMetrics, MetricParams, thesis_score  # noqa: F401  (re-exported)
 
-STATUS_CODES = {"solved": 0, "infeasible": 1, "solver_failed": 2, "check_failed": 3, "collided": 4, "done": 5}
+STATUS_CODES = {"solved": 0, "infeasible": 1, "solver_failed": 2, "check_failed": 3}  # trace "status" values
 TRACE_FIELDS = ("t", "x", "y", "theta", "v", "omega", "delta", "v_nom", "omega_nom", "h_min", "slack", "status")
 
 
