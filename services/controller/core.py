@@ -266,6 +266,50 @@ class SafetyController:
         idx = np.flatnonzero(res.active)
         return tuple((float(self._ox[i]), float(self._oy[i])) for i in idx)
 
+    def _solve(self, qvec: np.ndarray, z_nom: np.ndarray) -> tuple[str, np.ndarray, int]:
+        """Solve the assembled QP. Returns (status, z, OSQP iterations).
+
+        1. If the unconstrained minimiser z_nom satisfies every row exactly it is the optimum: no solve.
+        2. Otherwise OSQP (warm-started, moderate tolerance) with polishing: the KKT system of the active
+           set is solved directly, which makes the rows hold to round-off.
+        3. If polishing fails, OSQP again at the tight tolerance ``solver_eps``. The result is re-checked
+           against every row; anything but "solved" within ``check_tolerance`` is reported as failure.
+        """
+        A, lo, up = self._A, self._l, self._u
+        Az = A @ z_nom
+        if (Az >= lo).all() and (Az <= up).all():
+            return "solved", z_nom, 0
+        ws = self._ws
+        # The low-level workspace calls skip the wrapper's per-call copies (derivative cache, dict of info).
+        ws.update_data_vec(q=qvec, l=lo, u=up)
+        ws.update_data_mat(P_x=None, P_i=None, A_x=self._A_flat, A_i=None)
+        _quiet_solve(ws)
+        iters = int(ws.info.iter)
+        status_val = ws.info.status_val
+        if status_val == _OSQP_SOLVED and ws.info.status_polish == -1:
+            # Polishing failed: finish with ADMM at the tight tolerance.
+            self._solver.update_settings(eps_abs=self.p.solver_eps, eps_rel=self.p.solver_eps)
+            _quiet_solve(ws)
+            self._solver.update_settings(eps_abs=self._eps_coarse, eps_rel=self._eps_coarse)
+            iters += int(ws.info.iter)
+            status_val = ws.info.status_val
+        if status_val != _OSQP_SOLVED:
+            # A warm start from a very different active set can mislead OSQP's infeasibility test on these
+            # thin feasible sets (near h = 0): retry once from a cold start at the tight tolerance.
+            ws.warm_start(x=np.zeros(3), y=np.zeros(self.m))
+            self._solver.update_settings(eps_abs=self.p.solver_eps, eps_rel=self.p.solver_eps)
+            _quiet_solve(ws)
+            self._solver.update_settings(eps_abs=self._eps_coarse, eps_rel=self._eps_coarse)
+            iters += int(ws.info.iter)
+            status_val = ws.info.status_val
+        z = np.array(ws.solution.x)
+        if status_val != _OSQP_SOLVED or not np.isfinite(z).all():
+            return ("infeasible" if status_val in _OSQP_INFEASIBLE else "solver_failed"), z, iters
+        Az = A @ z
+        if np.maximum(lo - Az, Az - up).max() > self.p.check_tolerance:
+            return "check_failed", z, iters
+        return "solved", z, iters
+
     # ----------------------------------------------------------------------------------------------- step
     def step(self, obs: Observation, neighbours: list[Neighbour] = (), dt_s: float = 0.01) -> ControlResult:  # type: ignore[assignment]
         """Compute the safe input for the current observation. Never raises for numerical trouble: an
