@@ -46,15 +46,24 @@ class LatencyTable:
     first_cmd_ns: dict[str, int] = field(default_factory=dict)
     last_cmd_ns: dict[str, int] = field(default_factory=dict)
     commands: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    last_state_seq: dict[str, int] = field(default_factory=dict)
+    resolves: dict[str, int] = field(default_factory=lambda: defaultdict(int))
 
     def add(self, rec: TimingRecord) -> None:
+        """Add one loop. Only the first command answering a state counts: the controller may solve again
+        from the same state, predicted forward, between camera frames; those commands are counted in
+        ``resolves`` but would otherwise show the frame period as latency."""
+        cid = rec.car_id
+        if self.last_state_seq.get(cid) == rec.state_seq:
+            self.resolves[cid] += 1
+            return
+        self.last_state_seq[cid] = rec.state_seq
         for name, a, b in ROWS:
             ta, tb = getattr(rec, a), getattr(rec, b)
             if name == "image processing" and ta is None:
                 ta = rec.t_state_acquired_ns  # no separate frame stamp: acquisition -> estimate ready
             if ta is not None and tb is not None:
                 self.samples_ms[name].append((tb - ta) / 1e6)
-        cid = rec.car_id
         self.first_cmd_ns.setdefault(cid, rec.t_cmd_applied_ns)
         self.last_cmd_ns[cid] = rec.t_cmd_applied_ns
         self.commands[cid] += 1
@@ -64,12 +73,21 @@ class LatencyTable:
         self.extra_ms[row].append(ms)
 
     def loop_rate_hz(self) -> float | None:
-        """Mean commands applied per second, per car, averaged over cars."""
+        """Closed loops per second (states answered by an applied command), per car, averaged over cars."""
         rates = []
         for cid, n in self.commands.items():
             span = (self.last_cmd_ns[cid] - self.first_cmd_ns[cid]) / 1e9
             if n > 1 and span > 0:
                 rates.append((n - 1) / span)
+        return float(np.mean(rates)) if rates else None
+
+    def command_rate_hz(self) -> float | None:
+        """Commands applied per second per car, re-solves between states included."""
+        rates = []
+        for cid, n in self.commands.items():
+            span = (self.last_cmd_ns[cid] - self.first_cmd_ns[cid]) / 1e9
+            if n > 1 and span > 0:
+                rates.append((n - 1 + self.resolves.get(cid, 0)) / span)
         return float(np.mean(rates)) if rates else None
 
     def summary(self) -> dict[str, dict[str, float]]:
@@ -100,4 +118,8 @@ class LatencyTable:
             )
         rate = self.loop_rate_hz()
         lines.append(f"{'loop rate':<22}{(f'{rate:.1f} Hz' if rate else '-'):>10}{'':>26}{'25 Hz':>18}")
+        crate = self.command_rate_hz()
+        if crate and rate and crate > 1.05 * rate:
+            lines.append(f"{'command rate':<22}{f'{crate:.1f} Hz':>10}  (solved again between states, predicted)")
+
         return "\n".join(lines)

@@ -48,7 +48,10 @@ def lab_controller():
     sc = load_scenario("lab")
     test_bus = hub.bus("test")
     cmds = _collect(test_bus, keys.all_car_cmds(), CarCommand)
-    node = ControllerNode(hub.bus("ctrl"), ControllerServiceConfig("car1", stale_state_ms=100), clock)
+    # No re-solve between states here: these tests count the commands each state produces.
+    node = ControllerNode(
+        hub.bus("ctrl"), ControllerServiceConfig("car1", stale_state_ms=100, control_period_ms=0), clock
+    )
     node.start()
     test_bus.publish(
         keys.world_scenario(), encode(ScenarioAnnouncement(scenario_json=to_json(sc), t_published_ns=clock.now_ns()))
@@ -225,3 +228,16 @@ def test_delay_compensation_recovers_what_state_delay_costs():
     assert not on["collided"] and on["completed"]
     assert on["lap_time_s"] < off["lap_time_s"] - 1.0
     assert on["min_clearance_boundaries_m"] > off["min_clearance_boundaries_m"] + 0.02
+
+
+def test_resolving_between_camera_frames_keeps_the_car_going_at_30_hz():
+    """With states at 30 Hz (a camera) and one solve per state the car is driven open-loop for 33 ms at a
+    time and ends trapped at the corner obstacle; solving every 10 ms from the newest state predicted
+    forward completes the lap as with 100 Hz states."""
+    sc = load_scenario("lab", ["sim.state_period_s=0.0333"])
+    per_frame = run_inmemory(sc, 40.0, control_period_ms=0.0)["cars"]["car1"]
+    every_10ms = run_inmemory(sc, 40.0, control_period_ms=10.0)["cars"]["car1"]
+    assert per_frame["trapped"] and not per_frame["completed"]
+    assert every_10ms["completed"] and not every_10ms["collided"]
+    ref = run_inmemory(load_scenario("lab"), 40.0)["cars"]["car1"]
+    assert every_10ms["lap_time_s"] == pytest.approx(ref["lap_time_s"], abs=0.5)

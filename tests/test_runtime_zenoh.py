@@ -261,7 +261,9 @@ def test_controller_publishes_stop_when_the_state_stream_stops():
             after = [(t, c) for t, c in cmds if t > t_silent]
             stops = [(t, c) for t, c in after if c.status == "stale_stop"]
             assert stops and all(c.stop and c.v_mps == 0.0 for _, c in stops)
-            assert not any(c.status == "solved" for _, c in after)
+            # Between states the controller keeps solving from the last one predicted forward, but only
+            # while it is younger than the stale threshold; after that only stops.
+            assert all(t - t_silent < 0.1 + 0.05 for t, c in after if c.status == "solved")
             assert stops[0][0] - t_silent < 0.1 + 0.1  # stale threshold + tick and transport
         finally:
             ctrl.send_signal(signal.SIGINT)
@@ -273,8 +275,25 @@ def test_actuator_dry_run_closes_the_loop_through_the_ble_bridge_and_firmware_co
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     s_json = tmp_path / "s.json"
-    sim = py("-m", "services.sim", "--cars", "1", "--duration", "5", "--actuator", "dry-run", "--listen", ep,
-             "--connect", ep, "--summary", str(s_json), "--quiet", stderr=subprocess.PIPE, text=True)
+    sim = py(
+        "-m",
+        "services.sim",
+        "--cars",
+        "1",
+        "--duration",
+        "5",
+        "--actuator",
+        "dry-run",
+        "--listen",
+        ep,
+        "--connect",
+        ep,
+        "--summary",
+        str(s_json),
+        "--quiet",
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     _, err = sim.communicate(timeout=80)
     assert sim.returncode == 0, err
     s = json.loads(s_json.read_text())
@@ -293,8 +312,9 @@ def test_serve_scenario_announces_until_interrupted():
     dec = Decoder(ScenarioAnnouncement)
     with test_bus(port, "test") as bus:
         bus.subscribe(keys.world_scenario(), lambda k, p: (m := dec.decode(p)) and got.append(m))
-        srv = py("-m", "services.sim", "--serve-scenario", "--scenario", "follow", "--listen", ep, "--connect", ep,
-                 "--quiet")
+        srv = py(
+            "-m", "services.sim", "--serve-scenario", "--scenario", "follow", "--listen", ep, "--connect", ep, "--quiet"
+        )
         try:
             end = time.monotonic() + 15
             while len(got) < 2 and time.monotonic() < end:
@@ -314,8 +334,23 @@ def test_camera_loop_sim_perception_controller_completes_lab(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     s_json = tmp_path / "s.json"
-    sim = py("-m", "services.sim", "--scenario", "lab", "--perception", "sim", "--listen", ep, "--connect", ep,
-             "--summary", str(s_json), "--quiet", stderr=subprocess.PIPE, text=True)
+    sim = py(
+        "-m",
+        "services.sim",
+        "--scenario",
+        "lab",
+        "--perception",
+        "sim",
+        "--listen",
+        ep,
+        "--connect",
+        ep,
+        "--summary",
+        str(s_json),
+        "--quiet",
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     _, err = sim.communicate(timeout=110)
     assert sim.returncode == 0, err
     s = json.loads(s_json.read_text())
@@ -325,4 +360,6 @@ def test_camera_loop_sim_perception_controller_completes_lab(tmp_path):
     # The camera rows come from real measurements: rendering (acquisition) and detection (processing).
     assert lat["image acquisition"]["n"] > 300 and 0.1 < lat["image acquisition"]["median_ms"] < 40
     assert 0.05 < lat["image processing"]["median_ms"] < 20
-    assert 20.0 < s["loop_rate_hz"] < 40.0  # the camera's 30 Hz sets the loop rate
+    # Loops close at the camera's 30 Hz; the controller also solves between frames (every 10 ms).
+    assert 20.0 < s["loop_rate_hz"] < 40.0
+    assert s["command_rate_hz"] > 1.5 * s["loop_rate_hz"]

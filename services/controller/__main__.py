@@ -31,6 +31,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--cmd-latency-ms", type=float, default=1.0, help="command sent -> applied, for prediction")
     p.add_argument("--stale-ms", type=float, default=100.0, help="own state older than this -> stop (default 100)")
+    p.add_argument(
+        "--control-period-ms",
+        type=float,
+        default=10.0,
+        help="with --predict, solve again from the newest state at least this often (ms; 0: only on new states)",
+    )
+
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     add_bus_args(p)
     return p
@@ -43,10 +50,16 @@ def config_from_args(args: argparse.Namespace) -> ControllerServiceConfig:
         raise UserError(f"--car: {exc}") from None
     if not (0 <= args.cmd_latency_ms <= 1000):
         raise UserError(f"--cmd-latency-ms: expected 0..1000, got {args.cmd_latency_ms}")
+    if not (0 <= args.control_period_ms <= 1000):
+        raise UserError(f"--control-period-ms: expected 0..1000, got {args.control_period_ms}")
     if not (0 < args.stale_ms <= 10000):
         raise UserError(f"--stale-ms: expected 0 < ms <= 10000, got {args.stale_ms}")
     return ControllerServiceConfig(
-        car_id=args.car, predict=args.predict, cmd_latency_ms=args.cmd_latency_ms, stale_state_ms=args.stale_ms
+        car_id=args.car,
+        predict=args.predict,
+        cmd_latency_ms=args.cmd_latency_ms,
+        stale_state_ms=args.stale_ms,
+        control_period_ms=args.control_period_ms,
     )
 
 

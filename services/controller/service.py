@@ -41,6 +41,7 @@ class ControllerServiceConfig:
     stale_state_ms: float = 100.0  # own state older than this -> stop
     neighbour_stale_ms: float = 500.0  # neighbours older than this are ignored
     stop_period_ms: float = 50.0  # while stale, repeat the stop command this often
+    control_period_ms: float = 10.0  # with predict: re-solve from the newest state at least this often (0: off)
     status_period_s: float = 1.0
 
 
@@ -238,6 +239,18 @@ class ControllerNode:
                 if (now - self._last_stop_ns) / 1e6 >= self.cfg.stop_period_ms:
                     self.stale_stops += 1
                     self._publish_stop(own.state if own else None, now, "stale_stop")
+            elif (
+                self.ctrl is not None
+                and own is not None
+                and self.cfg.predict
+                and self.cfg.control_period_ms > 0
+                and self._last_solve_ns is not None
+                and (now - self._last_solve_ns) / 1e6 >= self.cfg.control_period_ms
+            ):
+                # States arrive slower than the control rate (a 30 fps camera): solve again from the same
+                # state predicted to now with the commands sent since, so the car is not driven open-loop
+                # for a whole frame.
+                self._solve(own.state, own.t_received_ns)
         if (now - self._last_status_ns) / 1e9 >= self.cfg.status_period_s:
             self._last_status_ns = now
             st = ControllerStatus(

@@ -18,7 +18,11 @@ from services.sim.runtime import SimNode
 
 
 def run_inmemory(
-    scenario: Scenario, duration_s: float, predict: bool = True, until_done: bool = True
+    scenario: Scenario,
+    duration_s: float,
+    predict: bool = True,
+    until_done: bool = True,
+    control_period_ms: float = 10.0,
 ) -> dict[str, Any]:
     """Run ``scenario`` for ``duration_s`` of simulated time; returns the sim node's summary."""
     hub = InMemoryHub()
@@ -32,6 +36,7 @@ def run_inmemory(
                 predict=predict,
                 cmd_latency_ms=scenario.sim.cmd_latency_ms,
                 stale_state_ms=max(100.0, 2 * scenario.sim.state_delay_ms),
+                control_period_ms=control_period_ms,
             ),
             clock,
         )

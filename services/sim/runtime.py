@@ -470,5 +470,6 @@ class SimNode:
             "dropped_messages": self.dropped,
             "latency": self.latency.summary(),
             "loop_rate_hz": self.latency.loop_rate_hz(),
+            "command_rate_hz": self.latency.command_rate_hz(),
             "parameters": msgspec.to_builtins(self.scenario),
         }
