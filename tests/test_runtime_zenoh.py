@@ -360,6 +360,6 @@ def test_camera_loop_sim_perception_controller_completes_lab(tmp_path):
     # The camera rows come from real measurements: rendering (acquisition) and detection (processing).
     assert lat["image acquisition"]["n"] > 300 and 0.1 < lat["image acquisition"]["median_ms"] < 40
     assert 0.05 < lat["image processing"]["median_ms"] < 20
-    # Loops close at the camera's 30 Hz; the controller also solves between frames (every 10 ms).
+    # Loops close at the camera's 30 Hz; the controller also solves between frames (15 ms after a solve).
     assert 20.0 < s["loop_rate_hz"] < 40.0
     assert s["command_rate_hz"] > 1.5 * s["loop_rate_hz"]

@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--control-period-ms",
         type=float,
-        default=10.0,
+        default=15.0,
         help="with --predict, solve again from the newest state at least this often (ms; 0: only on new states)",
     )
 

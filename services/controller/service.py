@@ -41,7 +41,7 @@ class ControllerServiceConfig:
     stale_state_ms: float = 100.0  # own state older than this -> stop
     neighbour_stale_ms: float = 500.0  # neighbours older than this are ignored
     stop_period_ms: float = 50.0  # while stale, repeat the stop command this often
-    control_period_ms: float = 10.0  # with predict: re-solve from the newest state at least this often (0: off)
+    control_period_ms: float = 15.0  # with predict: re-solve from the newest state at least this often (0: off)
     status_period_s: float = 1.0
 
 

@@ -22,7 +22,7 @@ def run_inmemory(
     duration_s: float,
     predict: bool = True,
     until_done: bool = True,
-    control_period_ms: float = 10.0,
+    control_period_ms: float = 15.0,
 ) -> dict[str, Any]:
     """Run ``scenario`` for ``duration_s`` of simulated time; returns the sim node's summary."""
     hub = InMemoryHub()
