@@ -232,8 +232,8 @@ def test_delay_compensation_recovers_what_state_delay_costs():
 
 def test_resolving_between_camera_frames_keeps_the_car_going_at_30_hz():
     """With states at 30 Hz (a camera) and one solve per state the car is driven open-loop for 33 ms at a
-    time and ends trapped at the corner obstacle; solving again 15 ms after the last solve, from the newest state predicted
-    forward completes the lap as with 100 Hz states."""
+    time and ends trapped at the corner obstacle; solving again 15 ms after the last solve, from the newest
+    state predicted forward, completes the lap as with 100 Hz states."""
     sc = load_scenario("lab", ["sim.state_period_s=0.0333"])
     per_frame = run_inmemory(sc, 40.0, control_period_ms=0.0)["cars"]["car1"]
     every_10ms = run_inmemory(sc, 40.0, control_period_ms=15.0)["cars"]["car1"]

@@ -36,6 +36,28 @@ def test_bus(port: int, name: str):
 test_bus.__test__ = False  # a helper, not a test
 
 
+def run_sim(ep: str, tmp_path: Path, *args: str, timeout_s: float) -> dict:
+    """``python -m services.sim ARGS`` on endpoint ``ep`` (quiet, summary to a file); returns the summary."""
+    s_json = tmp_path / "sim-summary.json"
+    proc = py(
+        "-m",
+        "services.sim",
+        *args,
+        "--listen",
+        ep,
+        "--connect",
+        ep,
+        "--summary",
+        str(s_json),
+        "--quiet",
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    _, err = proc.communicate(timeout=timeout_s)
+    assert proc.returncode == 0, err
+    return json.loads(s_json.read_text())
+
+
 @pytest.mark.timeout(90)
 def test_two_cars_as_separate_processes_and_the_monitor_table(tmp_path):
     port = free_port()
@@ -274,29 +296,7 @@ def test_controller_publishes_stop_when_the_state_stream_stops():
 def test_actuator_dry_run_closes_the_loop_through_the_ble_bridge_and_firmware_core(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    s_json = tmp_path / "s.json"
-    sim = py(
-        "-m",
-        "services.sim",
-        "--cars",
-        "1",
-        "--duration",
-        "5",
-        "--actuator",
-        "dry-run",
-        "--listen",
-        ep,
-        "--connect",
-        ep,
-        "--summary",
-        str(s_json),
-        "--quiet",
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    _, err = sim.communicate(timeout=80)
-    assert sim.returncode == 0, err
-    s = json.loads(s_json.read_text())
+    s = run_sim(ep, tmp_path, "--cars", "1", "--duration", "5", "--actuator", "dry-run", timeout_s=80)
     c = s["cars"]["car1"]
     assert not s["collided_any"] and c["progress"] > 0.12 and c["watchdog_trips"] == 0
     ble = s["latency"]["BLE communication"]
@@ -333,27 +333,7 @@ def test_camera_loop_sim_perception_controller_completes_lab(tmp_path):
     """sim (true poses) -> synthetic camera + perception -> controller -> sim, all over Zenoh."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    s_json = tmp_path / "s.json"
-    sim = py(
-        "-m",
-        "services.sim",
-        "--scenario",
-        "lab",
-        "--perception",
-        "sim",
-        "--listen",
-        ep,
-        "--connect",
-        ep,
-        "--summary",
-        str(s_json),
-        "--quiet",
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    _, err = sim.communicate(timeout=110)
-    assert sim.returncode == 0, err
-    s = json.loads(s_json.read_text())
+    s = run_sim(ep, tmp_path, "--scenario", "lab", "--perception", "sim", timeout_s=110)
     c = s["cars"]["car1"]
     assert c["completed"] and not s["collided_any"], c
     lat = s["latency"]
