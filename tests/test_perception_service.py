@@ -188,7 +188,12 @@ def test_controller_drives_on_camera_states_and_stops_when_the_car_is_lost() -> 
         d.run(0.01, pose_of=lambda i, t: (50.0, 50.0, 0.0, 0.0))
         ctrl.tick()
     late = cmds[n:]
-    assert late and all(c.stop for c in late) and late[-1].status == "stale_stop"
+    # Solves from the last state predicted forward continue only while it is younger than the stale
+    # threshold (100 ms); after that every command is a stop.
+    last_seen = max(c.t_state_acquired_ns for c in solved)
+    after = [c for c in late if c.t_published_ns - last_seen > 100_000_000]
+    assert after and all(c.stop for c in after) and late[-1].status == "stale_stop"
+    assert all(c.t_published_ns - last_seen <= 110_000_000 for c in late if not c.stop)
     ctrl.close()
 
 
