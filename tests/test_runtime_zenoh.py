@@ -166,7 +166,7 @@ def test_killed_controller_stops_its_car_and_a_restarted_one_rejoins(tmp_path):
         text=True,
     )
     flags = ["--connect", ep, "--listen", "tcp/127.0.0.1:0"]
-    ctrls = {cid: py("-m", "services.controller", "--car", cid, *flags) for cid in ("car1", "car2")}
+    ctrls: dict[str, subprocess.Popen] = {}
     speeds: list[tuple[float, float]] = []  # (monotonic time, car1 speed)
     alive: dict[str, bool] = {}
     dec = Decoder(CarState)
@@ -190,8 +190,10 @@ def test_killed_controller_stops_its_car_and_a_restarted_one_rejoins(tmp_path):
             bus.watch_liveliness(
                 keys.all_controller_liveliness(), lambda k, up: alive.__setitem__(keys.parse_car_id(k), up)
             )
+            # Controllers start after this process watches their tokens, so it sees them appear.
+            ctrls.update({cid: py("-m", "services.controller", "--car", cid, *flags) for cid in ("car1", "car2")})
             assert wait_for(lambda: speeds and speeds[-1][1] > 0.2, 30), "car1 never got going"
-            assert alive.get("car1") is True
+            assert wait_for(lambda: alive.get("car1") is True, 5.0), "car1's liveliness token never seen"
             # Garbage on car1's command key: dropped and counted by the sim, the car keeps driving.
             for _ in range(5):
                 bus.publish(keys.car_cmd("car1"), b"\xc1 not a command")
