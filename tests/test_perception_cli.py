@@ -187,3 +187,17 @@ def test_run_bad_source_and_missing_image_are_clear_errors_without_traceback(tmp
         timeout=60,
     )
     assert r.returncode == 2 and "image file not found" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_run_flags_set_the_synthetic_camera_effects() -> None:
+    from services.perception.__main__ import build_parser, config_from_args
+
+    args = build_parser().parse_args(
+        ["run", "--source", "sim", "--gain", "0.7", "--gradient", "0.3", "--drop-prob", "0.1", "--noise-dn", "5"]
+    )
+    r = config_from_args(args).service.render  # type: ignore[union-attr]
+    assert (r.gain, r.gradient_x, r.drop_probability, r.noise_sigma_dn) == (0.7, 0.3, 0.1, 5.0)
+    for bad, msg in (("--drop-prob=1", "--drop-prob: expected 0 <= p < 1"), ("--gain=0", "--gain: expected 0.1..10")):
+        r = subprocess.run([sys.executable, "-m", "services.perception", "run", "--source", "sim", bad],
+                           cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr

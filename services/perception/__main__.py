@@ -88,6 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"sim: pixel noise sigma in 8-bit units (default {d.noise_sigma_dn})")
     r.add_argument("--exposure-ms", type=float, default=d.exposure_s * 1e3,
                    help=f"sim: exposure time, sets the motion blur (default {d.exposure_s * 1e3:g} ms)")
+    r.add_argument("--gain", type=float, default=d.gain,
+                   help=f"sim: lighting, a global brightness gain (default {d.gain:g})")
+    r.add_argument("--gradient", type=float, default=d.gradient_x,
+                   help="sim: lighting, relative gain change across the image width (0.3 -> +-15 %%; default 0)")
+    r.add_argument("--drop-prob", type=float, default=d.drop_probability,
+                   help="sim: probability that a frame is dropped (default 0)")
     r.add_argument("--seed", type=int, default=0, help="sim: noise seed (default 0)")
     r.add_argument("--max-truth-age-ms", type=float, default=100.0,
                    help="sim: a car whose newest truth is older than this is not drawn (default 100)")
@@ -127,6 +133,12 @@ def _run_config(ns: argparse.Namespace) -> RunConfig:
         raise UserError(f"--noise-dn: expected 0..100, got {ns.noise_dn}")
     if not (0 <= ns.exposure_ms <= 100):
         raise UserError(f"--exposure-ms: expected 0..100, got {ns.exposure_ms}")
+    if not (0.1 <= ns.gain <= 10):
+        raise UserError(f"--gain: expected 0.1..10, got {ns.gain}")
+    if not (-1 <= ns.gradient <= 1):
+        raise UserError(f"--gradient: expected -1..1, got {ns.gradient}")
+    if not (0 <= ns.drop_prob < 1):
+        raise UserError(f"--drop-prob: expected 0 <= p < 1, got {ns.drop_prob}")
     if ns.seed < 0:
         raise UserError(f"--seed: expected >= 0, got {ns.seed}")
     if not (0 < ns.max_truth_age_ms <= 10000):
@@ -150,7 +162,8 @@ def _run_config(ns: argparse.Namespace) -> RunConfig:
         rate_hz=ns.rate_hz,
         width_px=width,
         height_px=height,
-        render=RenderConfig(noise_sigma_dn=ns.noise_dn, exposure_s=ns.exposure_ms / 1e3),
+        render=RenderConfig(noise_sigma_dn=ns.noise_dn, exposure_s=ns.exposure_ms / 1e3, gain=ns.gain,
+                            gradient_x=ns.gradient, drop_probability=ns.drop_prob),
         seed=ns.seed,
         max_truth_age_ms=ns.max_truth_age_ms,
         car_names=tuple(names),

@@ -102,6 +102,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(spawns python -m services.perception run --source sim)",
     )
     rt.add_argument(
+        "--camera-args",
+        default="",
+        metavar="ARGS",
+        help='with --perception sim: extra flags for the camera service, e.g. "--gain 0.7 --drop-prob 0.05"',
+    )
+    rt.add_argument(
         "--actuator",
         choices=["direct", "dry-run"],
         default="direct",

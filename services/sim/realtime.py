@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -141,6 +142,10 @@ def run_realtime(cfg: InProcessConfig, args: argparse.Namespace) -> int:
         raise UserError("--plot and --trace are for --inprocess runs (real-time runs record with --rerun save:PATH)")
     if not (1.0 <= args.wait_controllers_s <= 300):
         raise UserError(f"--wait-controllers-s: expected 1..300, got {args.wait_controllers_s}")
+    try:
+        camera_args = shlex.split(args.camera_args)
+    except ValueError as exc:
+        raise UserError(f"--camera-args {args.camera_args!r}: {exc}") from None
     car_ids = [c.id for c in sc.cars]
     duration = cfg.duration_s or sc.sim.duration_s or min(30.0, _one_lap_s(sc))
     viz = None
@@ -162,7 +167,7 @@ def run_realtime(cfg: InProcessConfig, args: argparse.Namespace) -> int:
             )
             node.start()
             if args.perception == "sim":
-                procs.append(spawn(["services.perception", "run", "--source", "sim"], "perception", args))
+                procs.append(spawn(["services.perception", "run", "--source", "sim", *camera_args], "perception", args))
             if args.actuator == "dry-run":
                 procs += [
                     spawn(["services.actuator_ble", "--car", cid, "--dry-run"], f"actuator-{cid}", args)
