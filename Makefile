@@ -43,4 +43,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_tuner.py --json out/bench_tuner.json
 
 clean:
-	rm -rf $(VENV) out build .pytest_cache
+	rm -rf $(VENV) out build .pytest_cache .cache

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from common import kernel_cache
 from common.models import speed_response, stopping_distance
 from common.track import _PAD as TRACK_PAD
 from services.controller import barriers as B
@@ -39,6 +40,8 @@ from services.controller.core import (
 from services.controller.nominal import pure_pursuit_plan, stanley_plan
 from services.controller.qp import QPSolver, make_solver
 
+kernel_cache.configure()  # before the decorators: this version's cache directory (common.kernel_cache)
+
 _INF = 1e30  # "no bound" for the solvers
 _V_FLOOR = 0.05  # m/s: speed below which steering is linearised as at this speed
 _VERIFY_TOL = 1e-6  # m^2: round-off allowed in the nonlinear check of h(X+)
@@ -57,7 +60,8 @@ def _ref_rollout(v0: float, d0: float, l_m: float, b: float, tau: float, tau_d: 
     the centre's total distance (the lag's tail beyond T added as a straight end)."""
     n = grid.size
     s_prev = 0.0
-    th = 0.0
+    c = 1.0
+    sn = 0.0
     cx = 0.0
     cy = 0.0
     k_prev = math.tan(d0) / L
@@ -76,15 +80,20 @@ def _ref_rollout(v0: float, d0: float, l_m: float, b: float, tau: float, tau_d: 
         else:
             k = 0.0
             dth = 0.0
-        half = 0.5 * dth
-        sinc = math.sin(half) / half if abs(half) > 1e-12 else 1.0
-        mid = th + half
         ds = s - s_prev
-        cx += ds * sinc * math.cos(mid)
-        cy += ds * sinc * math.sin(mid)
-        th += dth
-        px[i] = cx + l_m * math.cos(th)
-        py[i] = cy + l_m * math.sin(th)
+        if dth != 0.0:  # the heading as (cos, sin), turned by half a piece twice (K._integrate_path)
+            half = 0.5 * dth
+            ch, sh = math.cos(half), math.sin(half)
+            sinc = sh / half if abs(half) > 1e-12 else 1.0
+            cm, sm = c * ch - sn * sh, sn * ch + c * sh
+            cx += ds * sinc * cm
+            cy += ds * sinc * sm
+            c, sn = cm * ch - sm * sh, sm * ch + cm * sh
+        else:
+            cx += ds * c
+            cy += ds * sn
+        px[i] = cx + l_m * c
+        py[i] = cy + l_m * sn
         s_prev = s
         k_prev = k
     return s

@@ -11,7 +11,10 @@ import math
 import numpy as np
 from numba import njit
 
+from common import kernel_cache
 from common import models as _models
+
+kernel_cache.configure()  # before the decorators: this version's cache directory (common.kernel_cache)
 
 N_SAMPLES = 16  # polyline vertices of a braking path
 FINE = 2  # integration points per polyline piece
@@ -81,8 +84,13 @@ def _integrate_path(s: np.ndarray, k: np.ndarray, tau_d: float, l_m: float, px: 
     """The barrier point's path in the car frame from the distances s_i and curvatures k_i: the heading turns
     by (s_i - s_{i-1}) (k_{i-1} + k_i) / 2 over each piece (not at all for tau_delta = 0), the centre moves
     along the chord of the piece's arc (dist sinc(dtheta / 2) along the mean heading, no cancellation as
-    dtheta -> 0), and the point is l_m ahead of it. Writes px, py at every ``every``-th instant."""
-    th = 0.0
+    dtheta -> 0), and the point is l_m ahead of it. Writes px, py at every ``every``-th instant.
+
+    The heading is carried as (cos theta, sin theta) and turned by half a piece twice per piece (to the mean
+    heading, then to the next): two transcendental calls a piece instead of five, the same path to a few ulps
+    (cos^2 + sin^2 drifts from 1 by about 1e-16 a piece)."""
+    c = 1.0  # cos theta
+    sn = 0.0  # sin theta
     cx = 0.0
     cy = 0.0
     px[0] = l_m
@@ -90,15 +98,20 @@ def _integrate_path(s: np.ndarray, k: np.ndarray, tau_d: float, l_m: float, px: 
     for i in range(1, s.size):
         ds = s[i] - s[i - 1]
         dth = 0.5 * ds * (k[i - 1] + k[i]) if tau_d > 0.0 else 0.0
-        half = 0.5 * dth
-        sinc = math.sin(half) / half if abs(half) > 1e-12 else 1.0
-        mid = th + half
-        cx += ds * sinc * math.cos(mid)
-        cy += ds * sinc * math.sin(mid)
-        th += dth
+        if dth != 0.0:
+            half = 0.5 * dth
+            ch, sh = math.cos(half), math.sin(half)
+            sinc = sh / half if abs(half) > 1e-12 else 1.0
+            cm, sm = c * ch - sn * sh, sn * ch + c * sh  # the mean heading, theta + dtheta / 2
+            cx += ds * sinc * cm
+            cy += ds * sinc * sm
+            c, sn = cm * ch - sm * sh, sm * ch + cm * sh
+        else:
+            cx += ds * c
+            cy += ds * sn
         if i % every == 0:
-            px[i] = cx + l_m * math.cos(th)
-            py[i] = cy + l_m * math.sin(th)
+            px[i] = cx + l_m * c
+            py[i] = cy + l_m * sn
 
 
 @njit(cache=True)

@@ -17,7 +17,10 @@ from typing import Protocol
 import numpy as np
 from numba import njit
 
+from common import kernel_cache
 from common.config import ControllerParams
+
+kernel_cache.configure()  # before the decorators: this version's cache directory (common.kernel_cache)
 
 INF = 1e30
 

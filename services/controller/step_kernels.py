@@ -22,7 +22,10 @@ import math
 import numpy as np
 from numba import njit
 
+from common import kernel_cache
 from services.controller import kernels as K
+
+kernel_cache.configure()  # before the decorators: this version's cache directory (common.kernel_cache)
 
 INF = 1e30  # "no bound" for the solvers
 

@@ -16,10 +16,13 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from common import kernel_cache
 from common.geometry import Circle, Track
 from common.latency import StreamingQuantiles
 from common.track import _PAD
 from services.controller.kernels import project_walk
+
+kernel_cache.configure()  # before the decorators: this version's cache directory (common.kernel_cache)
 
 
 def thesis_score(
