@@ -24,7 +24,15 @@ from _helpers import free_port
 from common import keys
 from common.bus import BusConfigError, Credentials, ZenohBus, open_bus
 from common.config import load_scenario, replace, to_json
-from common.messages import CarCommand, CarState, ControllerStatus, Decoder, ScenarioAnnouncement, encode
+from common.messages import (
+    CarCommand,
+    CarState,
+    ControllerStatus,
+    Decoder,
+    ScenarioAnnouncement,
+    WorldStates,
+    encode,
+)
 
 pytestmark = [
     pytest.mark.zenoh,
@@ -268,9 +276,10 @@ def test_spawned_two_car_run_under_access_control_survives_forgeries_through_the
 
 @pytest.mark.timeout(120)
 def test_hidden_attacks_on_an_open_two_car_run_end_without_collision_or_silenced_car(tmp_path: Path) -> None:
-    """No access control: anyone on the bus sends future- and past-dated states (50 m away), forged sequence
-    numbers (their own publisher id and the real controller's), commands of their own and a scenario without
-    obstacles. Every one is dropped and counted; the run is what it would have been."""
+    """No access control: anyone on the bus sends future- and past-dated states (50 m away) on the cars' keys
+    and in WorldStates, forged sequence numbers (their own publisher ids and the real ones), commands of their
+    own and a scenario without obstacles. Every one is dropped and counted; the run is what it would have
+    been."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     s_json = tmp_path / "s.json"
@@ -291,6 +300,14 @@ def test_hidden_attacks_on_an_open_two_car_run_end_without_collision_or_silenced
                 speeds[st.car_id] = st.v_mps
                 real_state_pid[st.car_id] = st.publisher_id
 
+    real_world_pid: list[str] = []
+    wdec = Decoder(WorldStates)
+
+    def on_world(key: str, payload: bytes) -> None:
+        w = wdec.decode(payload)
+        if w is not None and not w.publisher_id.startswith("evil") and not real_world_pid:
+            real_world_pid.append(w.publisher_id)
+
     real_stops: dict[str, int] = {"car1": 0, "car2": 0}  # stop commands of the real controllers (no scenario yet)
 
     def on_cmd(key: str, payload: bytes) -> None:
@@ -310,7 +327,10 @@ def test_hidden_attacks_on_an_open_two_car_run_end_without_collision_or_silenced
             bus.subscribe(keys.all_car_states(), on_state)
             bus.subscribe(keys.all_car_cmds(), on_cmd)
             bus.subscribe(keys.all_car_statuses(), on_status)
-            assert wait_for(lambda: _moving(speeds) and len(real_cmd_pid) == 2, 60), f"never got going: {speeds}"
+            bus.subscribe(keys.world_states(), on_world)
+            assert wait_for(lambda: _moving(speeds) and len(real_cmd_pid) == 2 and real_world_pid, 60), (
+                f"never got going: {speeds}"
+            )
             pids = children_of(sim.pid)
             sc = load_scenario("lab")
             empty = encode(ScenarioAnnouncement(scenario_json=to_json(replace(sc, obstacles=[])),
@@ -327,6 +347,11 @@ def test_hidden_attacks_on_an_open_two_car_run_end_without_collision_or_silenced
                         (now - 10 * 10**9, real_state_pid[cid]),
                     ):
                         bus.publish(keys.car_state(cid), encode(_state(cid, 2**40 + k, 50.0, 50.0, t, who)))
+                        # the same in a WorldStates of both cars, from us and with the real source's id
+                        forged = tuple(_state(c, 2**40 + k, 50.0, 50.0, t, who) for c in ("car1", "car2"))
+                        for w_who in ("evil/4", real_world_pid[0]):
+                            w = WorldStates(states=forged, seq=2**40 + k, t_published_ns=now, publisher_id=w_who)
+                            bus.publish(keys.world_states(), encode(w))
                     bus.publish(keys.car_cmd(cid), encode(_cmd(cid, 1 + k, "evil/2")))  # v 0.8, full lock
                     if k % 15 == 0:  # every 150 ms: stop with seq 2**63, from us and with the real id
                         for who in ("evil/3", real_cmd_pid[cid]):
@@ -349,7 +374,9 @@ def test_hidden_attacks_on_an_open_two_car_run_end_without_collision_or_silenced
         assert car["watchdog_trips"] == 0 and car["stop_commands"] <= real_stops[cid], (car, real_stops)
         assert car["foreign_commands"] >= 250 and car["seq_jump_commands"] >= 15, car
     for cid, c in seen.items():  # the controllers' status messages carry their counters
-        assert c["future_stamp"] >= 250 and c["past_stamp"] >= 250 and c["foreign_source"] >= 10, (cid, c)
+        # The own state comes in the WorldStates, the own key unsubscribed: the forged WorldStates are dropped by
+        # their source gate (another publisher; the real one's id with a sequence jump), whatever they carry.
+        assert c["foreign_source"] >= 250 and c["seq_jump"] >= 250, (cid, c)
         assert c["resyncs"] == 0, (cid, c)
 
 

@@ -1,12 +1,13 @@
 """The controller service logic for one car, over any :class:`common.bus.Bus` (thin: decode, call, encode).
 
 * Learns the scenario from ``up2speed/world/scenario`` (so a controller needs only its car id).
-* Solves on every new state of its car (on ``up2speed/car/<id>/state``), using the newest states of the other
-  cars for the multi-vehicle barriers, and publishes a :class:`CarCommand` stamped at every stage. The other
-  cars' states come (``neighbours="world"``, the default) from the :class:`WorldStates` on
-  ``up2speed/world/states``, one message per sample for all of them: each controller wakes twice per sample
-  instead of once per car, and the state source sends each controller two messages instead of one per car
-  (with N cars, 2N sends per sample instead of N^2); or (``"cars"``) from each car's own state key.
+* Solves on every new state of its car, using the newest states of the other cars for the multi-vehicle
+  barriers, and publishes a :class:`CarCommand` stamped at every stage. With ``neighbours="world"`` (the
+  default) the states come in the :class:`WorldStates` on ``up2speed/world/states``, one message per sample for
+  all of them, the car's own included: each controller wakes once per sample whatever the number of cars. Its
+  own key (``up2speed/car/<id>/state``) is listened to until the WorldStates carry its state, and again after
+  OWN_FROM_WORLD_FALLBACK_S without (a source that publishes only the cars' keys still drives it). With
+  ``"cars"`` every state comes on its car's key (one message per car per sample).
 * Stale or missing state (older than ``stale_state_ms``) -> publishes stop (status ``stale_stop``).
 * An infeasible or failed QP -> publishes stop with the solver's status.
 * Delay compensation (``predict``), re-solves between slow states and the hold time: the control agent
@@ -90,6 +91,10 @@ RESOLVE_PERIOD_RATIO = 2.0
 PERIOD_WINDOW = 8
 #: Own states coming this long without a WorldStates (neighbours="world", more than one car): a warning [s].
 WORLD_SILENCE_WARN_S = 2.0
+#: With ``neighbours="world"`` the own state is taken from the WorldStates once they carry it (then the own key
+#: is unsubscribed: one message and one wake per sample instead of two); after this long without a WorldStates
+#: carrying it, from the own key again [s].
+OWN_FROM_WORLD_FALLBACK_S = 0.1
 
 #: Car ids whose state key is remembered (the rest are checked each time).
 MAX_CACHED_KEYS = 256
@@ -170,6 +175,11 @@ class ControllerNode:
         self._rejected_raw: bytes | None = None  # the last scenario refused (not parsed and logged again)
         self._cmd_publisher = ""
         self._subs: list[Subscription] = []
+        # neighbours="world": the own key's subscription while the own state comes on it, and whether (and
+        # when, monotonic ns) the WorldStates last carried it
+        self._own_sub: Subscription | None = None
+        self._own_from_world = False
+        self._own_world_mono_ns = 0
         self._token: LivelinessToken | None = None
         self._started = False
         self.last_result: ControlResult | None = None
@@ -186,7 +196,7 @@ class ControllerNode:
         self._cmd_publisher = self.bus.publisher_id(keys.car_cmd(self.cfg.car_id))
         self._subs.append(self.bus.subscribe(keys.world_scenario(), self._on_scenario))
         if self.cfg.neighbours == "world":
-            self._subs.append(self.bus.subscribe(keys.car_state(self.cfg.car_id), self._on_state))
+            self._own_sub = self.bus.subscribe(keys.car_state(self.cfg.car_id), self._on_state)
             self._subs.append(self.bus.subscribe(keys.world_states(), self._on_world))
         else:
             self._subs.append(self.bus.subscribe(keys.all_car_states(), self._on_state))
@@ -203,7 +213,8 @@ class ControllerNode:
     def close(self) -> None:
         with self._lock:
             self._started = False
-        for s in self._subs:
+        own_sub, self._own_sub = self._own_sub, None
+        for s in [*self._subs, *([own_sub] if own_sub is not None else [])]:
             s.close()
         self._subs.clear()
         with self._lock:
@@ -298,6 +309,8 @@ class ControllerNode:
         log.info("car %s: scenario '%s' (%s)", self.cfg.car_id, sc.name, sc.controller.mode)
 
     def _on_state(self, key: str, payload: bytes) -> None:
+        if self._own_from_world:
+            return  # (the own key, a copy of what the WorldStates brought, until its subscription is closed)
         st = self._state_dec.decode(payload)
         if st is None:
             return
@@ -329,35 +342,42 @@ class ControllerNode:
             if judged.verdict is not Verdict.OK:
                 return
             if own:
-                gate = self._own_gate
-            else:
-                nb_gate = self._nb_gates.get(st.car_id)
-                if nb_gate is None:
-                    nb_gate = SourceGate(int(self.cfg.neighbour_stale_ms * 1e6), self.trust.max_seq_jump)
-                    self._nb_gates[st.car_id] = nb_gate
-                gate = nb_gate
-            takeovers = gate.takeovers
+                self._take_own(st, t_recv, mono, judged.t_local_ns)
+                return
+            gate = self._nb_gates.get(st.car_id)
+            if gate is None:
+                gate = SourceGate(int(self.cfg.neighbour_stale_ms * 1e6), self.trust.max_seq_jump)
+                self._nb_gates[st.car_id] = gate
             if gate.admit(st.publisher_id, st.seq, mono) is not Verdict.OK:
                 return
-            known = _Known(st, t_recv, mono, judged.t_local_ns)
-            if not own:
-                self._others[st.car_id] = known
-                return
-            self._own = known
-            self.own_states += 1
-            if self._world_quiet_since_ns is None:
-                self._world_quiet_since_ns = mono
-            self._cpu_last_ns = self._cpu_clock()
-            if self._cpu0_ns is None:
-                self._cpu0_ns = self._cpu_last_ns
-            self._own_stamps.append(known.t_local_ns)
-            self._solve(known, replace=gate.takeovers != takeovers)
+            self._others[st.car_id] = _Known(st, t_recv, mono, judged.t_local_ns)
+
+    def _take_own(self, st: CarState, t_recv: int, mono: int, t_local_ns: int) -> bool:
+        """An own state whose stamp was judged believable (lock held): through the own source gate, then solve.
+        Returns whether it was admitted."""
+        gate = self._own_gate
+        takeovers = gate.takeovers
+        if gate.admit(st.publisher_id, st.seq, mono) is not Verdict.OK:
+            return False
+        known = _Known(st, t_recv, mono, t_local_ns)
+        self._own = known
+        self.own_states += 1
+        if self._world_quiet_since_ns is None:
+            self._world_quiet_since_ns = mono
+        self._cpu_last_ns = self._cpu_clock()
+        if self._cpu0_ns is None:
+            self._cpu0_ns = self._cpu_last_ns
+        self._own_stamps.append(known.t_local_ns)
+        self._solve(known, replace=gate.takeovers != takeovers)
+        return True
 
     def _on_world(self, key: str, payload: bytes) -> None:
         """The other cars' states of one sample (``neighbours="world"``). The message follows one publisher at a
         time with its own sequence (a forged, replayed or second source is dropped); each state in it is
-        judged like a state on its own key (a car of the scenario, a believable stamp on the sender's clock);
-        this car's own entry is skipped (its state comes on its own key, with its own checks)."""
+        judged like a state on its own key (a car of the scenario, a believable stamp on the sender's clock).
+        This car's own entry, judged the same way and then through the own state's gate (the sequence of its
+        publisher, as on the own key), is solved on once the others are in: the step sees this sample's
+        neighbours."""
         msg = self._world_dec.decode(payload)
         if msg is None:
             return
@@ -368,10 +388,9 @@ class ControllerNode:
             if self._world_gate.admit(msg.publisher_id, msg.seq, mono) is not Verdict.OK:
                 return
             self._world_quiet_since_ns, self._world_silence_warned = mono, False
+            mine: tuple[CarState, int] | None = None
             for st in msg.states:
-                if st.car_id == self.cfg.car_id:
-                    continue
-                if st.car_id not in self._car_ids:
+                if st.car_id not in self._car_ids and st.car_id != self.cfg.car_id:
                     self._drops[UNKNOWN_CAR] += 1
                     continue
                 judged = self._guard.check(source, st.t_acquired_ns, t_recv, mono)
@@ -382,8 +401,35 @@ class ControllerNode:
                         msg.publisher_id or "an unnamed publisher",
                         self._guard.offset_ns(source) / 1e9,
                     )
-                if judged.verdict is Verdict.OK:
+                if judged.verdict is not Verdict.OK:
+                    continue
+                if st.car_id == self.cfg.car_id:
+                    mine = (st, judged.t_local_ns)
+                else:
                     self._others[st.car_id] = _Known(st, t_recv, mono, judged.t_local_ns)
+            if mine is not None and self._take_own(mine[0], t_recv, mono, mine[1]):
+                self._own_world_mono_ns = mono
+                if not self._own_from_world:
+                    self._own_from_world = True
+                    self.wake.set()  # tick closes the own key's subscription
+
+    def _own_source(self) -> None:
+        """neighbours="world": close the own key's subscription once the WorldStates carry the own state; open
+        it again after OWN_FROM_WORLD_FALLBACK_S without them (a source that stopped sending WorldStates, or no
+        longer lists this car). Outside the lock: a subscription closes after its running callbacks."""
+        if self.cfg.neighbours != "world" or not self._started:
+            return
+        with self._lock:
+            quiet_ns = self.clock.monotonic_ns() - self._own_world_mono_ns
+            if self._own_from_world and quiet_ns > OWN_FROM_WORLD_FALLBACK_S * 1e9:
+                self._own_from_world = False
+                log.info("car %s: own state from %s again (no WorldStates carry it)", self.cfg.car_id, "its key")
+            via_world, sub = self._own_from_world, self._own_sub
+        if via_world and sub is not None:
+            self._own_sub = None
+            sub.close()
+        elif not via_world and sub is None:
+            self._own_sub = self.bus.subscribe(keys.car_state(self.cfg.car_id), self._on_state)
 
     # ------------------------------------------------------------------------------------------- solve
     def state_period_ns(self) -> float | None:
@@ -496,7 +542,8 @@ class ControllerNode:
 
     # -------------------------------------------------------------------------------------------- tick
     def tick(self) -> None:
-        """Stale-state watchdog and status; call every few milliseconds."""
+        """Stale-state watchdog, the own state's source, status; call every few milliseconds."""
+        self._own_source()
         now = self.clock.now_ns()
         with self._lock:
             own = self._own
@@ -558,6 +605,12 @@ class ControllerNode:
         now, mono = self.clock.now_ns(), self.clock.monotonic_ns()
         waits_ns = [self._last_status_ns + cfg.status_period_s * 1e9 - now]
         with self._lock:
+            if self._own_from_world:  # closing the own key's subscription, or the fallback deadline
+                waits_ns.append(
+                    0
+                    if self._own_sub is not None
+                    else self._own_world_mono_ns + OWN_FROM_WORLD_FALLBACK_S * 1e9 - mono + 1
+                )
             agent = self.agent
             if self.ctrl is not None and agent is not None:
                 stale_ns = cfg.stale_state_ms * 1e6
