@@ -171,7 +171,7 @@ class ControllerParams(_Base):
     path_following: bool = True
     avoidance: Literal["plan", "barrier"] = "plan"
     model: Literal["declared", "ideal"] = "declared"
-    solver: Literal["daqp", "osqp"] = "daqp"
+    solver: Literal["active_set", "daqp", "osqp"] = "daqp"
     alpha_p: Annotated[float, Meta(gt=0.0, le=1000.0)] = 3.0
     alpha_q: Annotated[float, Meta(gt=0.0, le=5.0)] = 1.0
     ihocbf_alpha1: Annotated[float, Meta(gt=0.0, le=1000.0)] = 2.0

@@ -1,6 +1,8 @@
 """The controller's QP solvers behind one small protocol: min 1/2 z'Pz + q'z s.t. l <= Az <= u (no I/O).
 
-Two backends: DAQP (a dual active-set method, exact on these small dense QPs) and OSQP (ADMM with
+Three backends: the project's compiled dual active-set method for this QP (services.controller.qp_kernel:
+three variables, diagonal P; the compiled controller step calls it itself, this object is for tests and
+benchmarks), DAQP (a dual active-set method, exact on these small dense QPs) and OSQP (ADMM with
 polishing, one persistent workspace per car with a fixed dense sparsity pattern). Either way a step whose
 nominal input already satisfies every row returns it without a solve (it is the optimum), a solution is
 accepted only with the solver's "solved" status, and every row is re-checked to ``check_tolerance``.
@@ -18,8 +20,11 @@ import numpy as np
 from numba import njit
 
 from common.config import ControllerParams
+from services.controller import qp_kernel as QK
+from services.controller.qp_kernel import rows_hold
 
 INF = 1e30
+STATUS = ("solved", "infeasible", "solver_failed", "check_failed")  # of qp_kernel's codes
 
 
 class QPSolver(Protocol):
@@ -41,16 +46,6 @@ class QPSolver(Protocol):
 def _feasible(A: np.ndarray, lo: np.ndarray, up: np.ndarray, z: np.ndarray, tol: float) -> bool:
     Az = A @ z
     return bool(np.all(Az >= lo - tol) and np.all(Az <= up + tol))
-
-
-@njit(cache=True)
-def rows_hold(A: np.ndarray, lo: np.ndarray, up: np.ndarray, z: np.ndarray, tol: float) -> bool:
-    """lo - tol <= A z <= up + tol on every row (A has 3 columns); False for a NaN in z."""
-    for i in range(A.shape[0]):
-        az = A[i, 0] * z[0] + A[i, 1] * z[1] + A[i, 2] * z[2]
-        if not (az >= lo[i] - tol and az <= up[i] + tol):
-            return False
-    return True
 
 
 @njit(cache=True)
@@ -127,6 +122,21 @@ class DaqpSolver:
         if not rows_hold(A, lo, up, z, tol):
             return "check_failed", z, iters
         return "solved", z, iters
+
+
+class ActiveSetSolver:
+    """The compiled dual active-set method (services.controller.qp_kernel.solve_qp) behind the protocol: what
+    the compiled step does with ``controller.solver = "active_set"``, callable from Python."""
+
+    def __init__(self, max_iter: int = QK.MAX_ITER) -> None:
+        self.max_iter = max_iter
+
+    def solve(self, P, q, A, lo, up, z_nom, tol):  # type: ignore[no-untyped-def]
+        if rows_hold(A, lo, up, z_nom, 0.0):
+            return "solved", z_nom, 0
+        z = np.empty(3)
+        code, iters = QK.solve_qp(A, lo, up, np.ascontiguousarray(np.diagonal(P)), q, tol, z, self.max_iter)
+        return STATUS[code], z, iters
 
 
 class _NullWriter:
@@ -221,4 +231,6 @@ def make_solver(name: str, P: np.ndarray, m: int, params: ControllerParams) -> Q
     """The backend named by ``controller.solver``."""
     if name == "osqp":
         return OsqpSolver(P, m, params)
+    if name == "active_set":
+        return ActiveSetSolver()
     return DaqpSolver()
