@@ -301,6 +301,7 @@ class SafetyController:
             SK.I_N_NB: self.n_nb,
             SK.I_BV_STRIDE: self._bv_stride,
             SK.I_NBV: self._nbv,
+            SK.I_SOLVER: c.solver == "active_set",  # solved inside the compiled step (never stage 1)
         }.items():
             ip[i] = int(value)
         cen = track._centre  # type: ignore[attr-defined]

@@ -4,12 +4,14 @@ services.controller.core says what the step computes and why the command is safe
 computation without the interpreter between its pieces. :func:`step_fast` computes the nominal input, the
 fixed rows (speed box, steering limits, CLF, curvature), the barrier rows on the braking path (obstacles,
 boundary vertices, other cars), the closed-form QPs, the row margins and the check after the step on
-buffers allocated once per controller (:class:`services.controller.core.SafetyController`). Two things stay
-in Python: the solver, for the QPs without a closed-form optimum (then :func:`step_finish` completes the
-step from its solution), and the thesis' iHOCBF rows of the ihocbf mode (added between :func:`step_fast`
-and :func:`step_easy`). The pieces are the kernels of services.controller.kernels, each tested against its
-numpy reference (tests/test_kernels.py); the Python orchestration this replaced is kept as the reference
-of tests/test_step_equivalence.py, and the two agree to 1e-9 on closed-loop and random states.
+buffers allocated once per controller (:class:`services.controller.core.SafetyController`). The QPs without
+a closed-form optimum are solved here too with ``controller.solver = "active_set"`` (the compiled dual
+active-set method of services.controller.qp_kernel); with DAQP or OSQP they go to the Python solver and
+:func:`step_finish` completes the step from its solution. The thesis' iHOCBF rows of the ihocbf mode stay in
+Python (added between :func:`step_fast` and :func:`step_easy`). The pieces are the kernels of
+services.controller.kernels, each tested against its numpy reference (tests/test_kernels.py); the Python
+orchestration this replaced is kept as the reference of tests/test_step_equivalence.py, and the two agree
+to 1e-9 on closed-loop and random states.
 
 Units: metres, seconds, radians; barrier values in m^2. Buffers and their layouts are the ``P_*``, ``I_*``,
 ``C_*`` and path indices below, filled by SafetyController.
@@ -23,6 +25,7 @@ import numpy as np
 from numba import njit
 
 from services.controller import kernels as K
+from services.controller import qp_kernel as QK
 
 INF = 1e30  # "no bound" for the solvers
 
@@ -39,7 +42,7 @@ MAX_HOLD_CHECKS = 8  # states checked along the car's command hold
 HOLD_SPACING_S = 0.025  # s: the closest those states are (beyond the first, one step on)
 
 MODE_CLF_CBF, MODE_CBF, MODE_LOOKAHEAD, MODE_IHOCBF = range(4)
-STATUS = ("solved", "infeasible", "solver_failed", "check_failed", "braking")
+STATUS = ("solved", "infeasible", "solver_failed", "check_failed", "braking")  # the first four: qp_kernel's
 SOLVED, INFEASIBLE, SOLVER_FAILED, CHECK_FAILED, BRAKING = range(5)
 KIND_OBSTACLE, KIND_BOUNDARY, KIND_CAR = range(3)
 
@@ -54,11 +57,12 @@ KIND_OBSTACLE, KIND_BOUNDARY, KIND_CAR = range(3)
     P_HOLD,  # the barrier model's command hold (s): the longest the car applies one command
     N_PRM,
 ) = range(40)  # fmt: skip
-# iprm: the controller's constant integers and switches.
+# iprm: the controller's constant integers and switches; I_SOLVER: 1 solves the QPs without a closed form here
+# (qp_kernel.solve_qp, controller.solver = "active_set"), 0 leaves them to the Python solver (stage 1).
 (
     I_MODE, I_STANLEY, I_PATH_FOLLOWING, I_OMEGA_REF, I_USE_CLF, I_BRAKING_STATIC, I_PROFILE, I_CBF_CURV,
-    I_REL, I_IDEAL, I_N_BND, I_N_NB, I_BV_STRIDE, I_NBV, N_IPRM,
-) = range(15)  # fmt: skip
+    I_REL, I_IDEAL, I_N_BND, I_N_NB, I_BV_STRIDE, I_NBV, I_SOLVER, N_IPRM,
+) = range(16)  # fmt: skip
 # ctx: what step_fast leaves for step_easy / step_finish, then q, z_nom, z (3 each), then C_PER_CAR numbers per
 # car row: h, radius, promise (1: a leader's row), tail (1: the other car is a leader ahead whose braking path
 # from now is kept for the check over the hold) and that path's horizon (s).
@@ -448,16 +452,21 @@ def step_easy(prm: np.ndarray, ip: np.ndarray, bv: np.ndarray, obs: np.ndarray, 
               kind: np.ndarray, act: np.ndarray,
               ctx: np.ndarray) -> tuple[int, int, float, float, float, int, float, float, bool, int]:  # fmt: skip
     """The cost, min 1/2 (u - u_nom)^T W (u - u_nom) + p_slack s^2, and the easy QPs (the nominal feasible, or
-    one violated row: K.easy_qp) whose closed-form optimum finishes the step (stage 2); stage 1 otherwise."""
+    one violated row: K.easy_qp) whose closed-form optimum finishes the step (stage 2). The others: with
+    ip[I_SOLVER] set, the compiled active-set method solves them and the step finishes here (stage 2, its
+    status and iterations); stage 1 otherwise (the Python solver, then step_finish)."""
     v, v_nom, w_nom = ctx[C_V], ctx[C_V_NOM], ctx[C_W_NOM]
     u1_nom = prm[P_IHOCBF_GAIN] * (v_nom - v) if ip[I_MODE] == MODE_IHOCBF else v_nom
     q, z_nom, z = ctx[C_Q : C_Q + 3], ctx[C_Z_NOM : C_Z_NOM + 3], ctx[C_Z : C_Z + 3]
     q[0], q[1], q[2] = -prm[P_W_V] * u1_nom, -prm[P_W_OMEGA] * w_nom, 0.0
     z_nom[0], z_nom[1], z_nom[2] = u1_nom, w_nom, 0.0
     easy = K.easy_qp(A, bnd[0], bnd[1], prm[P_P_DIAG0 : P_P_DIAG0 + 3], z_nom, 0.1 * prm[P_CHECK_TOL], z)
-    if easy < 0:
+    if easy >= 0:
+        return step_finish(prm, ip, bv, obs, obs_r, paths, work, A, bnd, rows, kind, act, ctx, SOLVED, z, 0)
+    if ip[I_SOLVER] == 0:
         return 1, 0, 0.0, 0.0, 0.0, 0, 0.0, 0.0, False, 0
-    return step_finish(prm, ip, bv, obs, obs_r, paths, work, A, bnd, rows, kind, act, ctx, SOLVED, z, 0)
+    status, iters = QK.solve_qp(A, bnd[0], bnd[1], prm[P_P_DIAG0 : P_P_DIAG0 + 3], q, prm[P_CHECK_TOL], z, QK.MAX_ITER)
+    return step_finish(prm, ip, bv, obs, obs_r, paths, work, A, bnd, rows, kind, act, ctx, status, z, iters)
 
 
 @njit(cache=True)
