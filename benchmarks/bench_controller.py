@@ -8,10 +8,13 @@ whole step (braking paths, rows, QP, the check after the step) is timed with per
 the thread's CPU clock (``*_cpu_*``: on a shared, loaded machine the wall figures include the time the
 process waited for a core; the CPU figures are what the step itself costs). The QPs that
 needed a solver (neither the nominal input nor a one-row projection was the optimum) are captured and solved
-again by both backends, DAQP and OSQP, against Clarabel through cvxpy as the reference: time and failures
-on feasible QPs. The cvxpy baselines solve the very QPs the controller assembled, in the same run.
+again by every backend, the compiled active-set method, DAQP and OSQP, against Clarabel through cvxpy as the
+reference: time and failures on feasible QPs (the active-set method also timed inside compiled code, where
+the controller step calls it, without the Python call). The cvxpy baselines solve the very QPs the
+controller assembled, in the same run. The closed loop runs with each solver in turn, interleaved
+(``--repeats`` rounds; the best of each), so that the machine's load falls on both alike.
 Targets (2-core machine): <= 40 us median and <= 150 us p99 per car step, >= 100x faster than cvxpy
-rebuilt per step, >= 20,000 closed-loop car-steps per second on one core for four_cars.
+rebuilt per step, >= 20,000 closed-loop car-steps per second on one core for four_cars (default solver).
 """
 
 from __future__ import annotations
@@ -25,15 +28,28 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common.config import load_scenario  # noqa: E402
+from common.config import ControllerParams, load_scenario  # noqa: E402
 from common.geometry import build_track, place_obstacles  # noqa: E402
 from common.models import car_dynamics  # noqa: E402
 from services.controller.core import Neighbour, Observation, SafetyController  # noqa: E402
-from services.controller.qp import DaqpSolver, OsqpSolver  # noqa: E402
+from services.controller.qp import ActiveSetSolver, DaqpSolver, OsqpSolver, QPSolver  # noqa: E402
+from services.controller.qp_kernel import MAX_ITER, solve_qp  # noqa: E402
 from services.sim.core import simulate  # noqa: E402
+
+SOLVERS = ("active_set", "daqp", "osqp")
+
+
+@njit(cache=False)
+def _solve_repeated(A, lo, up, p_diag, q, tol, z, n):  # type: ignore[no-untyped-def]
+    """solve_qp n times from compiled code (as the controller step calls it): the solve without the Python call."""
+    iters = 0
+    for _ in range(n):
+        iters += solve_qp(A, lo, up, p_diag, q, tol, z, MAX_ITER)[1]
+    return iters
 
 
 def replay(name: str) -> dict:
@@ -152,11 +168,13 @@ def cvxpy_baseline(qps: list, n_steps: int, rebuild: bool) -> dict:
     }
 
 
-def solvers_on_captured(qps: list) -> dict:
-    """Both backends on the captured QPs: median time per solve and failures on the feasible ones (feasible
-    and optimum by Clarabel at 1e-10). A failure is a status other than solved, a row violated by more than
-    1e-6, or an objective worse than Clarabel's by more than 1e-7 (1 + |f|): these QPs are flat along omega
-    (W_omega << W_v), so solutions of equal cost can differ by 1e-4 rad/s, and the cost is what decides."""
+def solvers_on_captured(qps: list, repeats: int = 200) -> dict:
+    """Every backend on the captured QPs: median and p99 time per solve through the QPSolver protocol (a Python
+    call) and failures on the feasible ones (feasible and optimum by Clarabel at 1e-10). A failure is a status
+    other than solved, a row violated by more than 1e-6, or an objective worse than Clarabel's by more than
+    1e-7 (1 + |f|): these QPs are flat along omega (W_omega << W_v), so solutions of equal cost can differ by
+    1e-4 rad/s, and the cost is what decides. The active-set method is also timed inside compiled code
+    (``compiled_median_us``: each QP solved ``repeats`` times in one compiled loop, the mean per solve)."""
     import cvxpy as cp
 
     params = load_scenario("lab").controller
@@ -171,11 +189,15 @@ def solvers_on_captured(qps: list) -> dict:
         prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
         refs.append((np.asarray(z.value), float(prob.value)) if prob.status == "optimal" else None)
     feasible = [i for i, r in enumerate(refs) if r is not None]
-    for name in ("daqp", "osqp"):
+    for name in SOLVERS:
         times, failures = [], 0
         for i in feasible:
             (P, q, A, lo, up), _ = qps[i]
-            solver = DaqpSolver() if name == "daqp" else OsqpSolver(P, len(lo), params)
+            solver: QPSolver
+            if name == "osqp":
+                solver = OsqpSolver(P, len(lo), params)
+            else:
+                solver = DaqpSolver() if name == "daqp" else ActiveSetSolver()
             z_far = np.array([1e3, 1e3, 0.0])  # no shortcut: the nominal is never feasible here
             t0 = time.perf_counter_ns()
             status, zz, _ = solver.solve(P, q, A, lo, up, z_far, 1e-6)
@@ -192,42 +214,63 @@ def solvers_on_captured(qps: list) -> dict:
             "p99_us": float(np.percentile(times, 99)) if times else math.nan,
             "failures_on_feasible": failures,
         }
+    compiled = []
+    for i in feasible:
+        (P, q, A, lo, up), _ = qps[i]
+        p_diag, z = np.ascontiguousarray(np.diagonal(P)), np.empty(3)
+        _solve_repeated(A, lo, up, p_diag, q, 1e-6, z, 1)
+        t0 = time.perf_counter_ns()
+        _solve_repeated(A, lo, up, p_diag, q, 1e-6, z, repeats)
+        compiled.append((time.perf_counter_ns() - t0) / 1e3 / repeats)
+    if compiled:
+        out["active_set"]["compiled_median_us"] = float(np.median(compiled))
+        out["active_set"]["compiled_p99_us"] = float(np.percentile(compiled, 99))
     out["infeasible_qps"] = len(refs) - len(feasible)
     return out
 
 
-def closed_loop_rate(name: str, repeats: int = 3) -> dict:
-    sc = load_scenario(name)
-    best = best_cpu = math.inf
-    steps = 0
+def closed_loop_rates(name: str, solvers: tuple[str, ...], repeats: int = 3) -> list[dict]:
+    """Closed-loop car-steps per second with each solver, the runs interleaved (solver after solver, ``repeats``
+    rounds) so that the machine's load falls on all alike; the best run of each (wall and CPU)."""
+    best = {s: (math.inf, math.inf) for s in solvers}
+    steps = {s: 0 for s in solvers}
     for _ in range(repeats):
-        c0 = time.process_time()
-        t0 = time.perf_counter()
-        res = simulate(sc)
-        best = min(best, time.perf_counter() - t0)
-        best_cpu = min(best_cpu, time.process_time() - c0)
-        steps = res.summary["steps"] * len(sc.cars)
-    return {
-        "scenario": name,
-        "car_steps": steps,
-        "wall_s": best,
-        "car_steps_per_s": steps / best,
-        "cpu_s": best_cpu,
-        "car_steps_per_cpu_s": steps / best_cpu,
-    }
+        for solver in solvers:
+            sc = load_scenario(name, [f"controller.solver={solver}"])
+            c0 = time.process_time()
+            t0 = time.perf_counter()
+            res = simulate(sc)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            best[solver] = (min(best[solver][0], wall), min(best[solver][1], cpu))
+            steps[solver] = res.summary["steps"] * len(sc.cars)
+    return [
+        {
+            "scenario": name,
+            "solver": s,
+            "car_steps": steps[s],
+            "wall_s": best[s][0],
+            "car_steps_per_s": steps[s] / best[s][0],
+            "cpu_s": best[s][1],
+            "car_steps_per_cpu_s": steps[s] / best[s][1],
+        }
+        for s in solvers
+    ]
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument("--cvxpy-steps", type=int, default=300, help="QPs to solve with cvxpy (default 300)")
+    ap.add_argument("--repeats", type=int, default=3, help="closed-loop rounds over the solvers (default 3)")
     args = ap.parse_args()
+    default = ControllerParams().solver
     one = replay("lab")
     four = replay("four_cars")
     cvx = cvxpy_baseline(four["_qps"], args.cvxpy_steps, rebuild=True)
     cvx_param = cvxpy_baseline(four["_qps"], args.cvxpy_steps, rebuild=False)
     solvers = solvers_on_captured(one["_qps"] + four["_qps"])
-    rates = [closed_loop_rate("lab"), closed_loop_rate("four_cars")]
+    rates = closed_loop_rates("lab", SOLVERS, args.repeats) + closed_loop_rates("four_cars", SOLVERS, args.repeats)
+    rate = {(r["scenario"], r["solver"]): r for r in rates}
     for r in (one, four):
         r.pop("_qps")
     out = {
@@ -239,12 +282,14 @@ def main() -> int:
         "speedup_vs_cvxpy_all_steps": cvx["median_us"] / four["step_median_us"],
         "speedup_vs_cvxpy_solver_steps": cvx["median_us"] / four["solver_steps_median_us"],
         "speedup_vs_cvxpy_parametrised_all_steps": cvx_param["median_us"] / four["step_median_us"],
+        "default_solver": default,
         "closed_loop": rates,
         "targets": {
             "step_median_us<=40": max(one["step_median_us"], four["step_median_us"]) <= 40,
             "step_p99_us<=150": max(one["step_p99_us"], four["step_p99_us"]) <= 150,
             "speedup>=100": cvx["median_us"] / four["step_median_us"] >= 100,
-            "four_cars_car_steps_per_s>=20000": rates[1]["car_steps_per_s"] >= 20000,
+            "four_cars_car_steps_per_s>=20000": rate[("four_cars", default)]["car_steps_per_s"] >= 20000,
+            "active_set_failures_on_feasible==0": solvers["active_set"]["failures_on_feasible"] == 0,
             "daqp_failures_on_feasible==0": solvers["daqp"]["failures_on_feasible"] == 0,
         },
     }
@@ -257,11 +302,16 @@ def main() -> int:
             f"a solver needed on {100 * r['solver_called_fraction']:.0f}% of steps, "
             f"those: median {r['solver_steps_median_us']:.0f} us, p99 {r['solver_steps_p99_us']:.0f} us"
         )
-    for name in ("daqp", "osqp"):
+    for name in SOLVERS:
         sv = solvers[name]
+        inside = (
+            f" (inside compiled code: median {sv['compiled_median_us']:.2f} us, p99 {sv['compiled_p99_us']:.2f} us)"
+            if "compiled_median_us" in sv
+            else ""
+        )
         print(
-            f"{name} on {sv['qps']} captured feasible QPs: median {sv['median_us']:.1f} us, p99 {sv['p99_us']:.1f} us, "
-            f"{sv['failures_on_feasible']} failures"
+            f"{name} on {sv['qps']} captured feasible QPs: median {sv['median_us']:.1f} us, p99 {sv['p99_us']:.1f} us"
+            f"{inside}, {sv['failures_on_feasible']} failures"
         )
     for c in (cvx, cvx_param):
         print(
@@ -275,8 +325,9 @@ def main() -> int:
         f"problem: {out['speedup_vs_cvxpy_parametrised_all_steps']:.1f}x"
     )
     for r in rates:
+        mark = " (default)" if r["solver"] == default else ""
         print(
-            f"closed loop {r['scenario']}: {r['car_steps_per_s']:.0f} car-steps/s "
+            f"closed loop {r['scenario']}, {r['solver']}{mark}: {r['car_steps_per_s']:.0f} car-steps/s "
             f"({r['car_steps']} in {r['wall_s']:.2f} s; {r['car_steps_per_cpu_s']:.0f} per CPU second)"
         )
     print("targets:", ", ".join(f"{k}: {'met' if v else 'MISSED'}" for k, v in out["targets"].items()))
