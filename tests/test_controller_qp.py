@@ -16,10 +16,10 @@ from common.geometry import Circle, build_track, place_obstacles
 from common.models import PlantState, car_dynamics, plant_step
 from services.controller import barriers as B
 from services.controller import kernels as K
-from services.controller.braking import braking_path, to_world
-from services.controller.core import Neighbour, Observation, SafetyController
 from services.controller import qp_kernel as QK
 from services.controller import step_kernels as SK
+from services.controller.braking import braking_path, to_world
+from services.controller.core import Neighbour, Observation, SafetyController
 from services.controller.qp import ActiveSetSolver, DaqpSolver, OsqpSolver
 from services.sim.core import simulate
 

@@ -23,8 +23,9 @@ belongs to, specialised to three variables and a diagonal P:
   multipliers are free. The dual objective grows with every constraint added, so the method terminates;
   it is also bounded by ``max_iter`` additions and removals.
 * Infeasible: a violated p for which both steps are unbounded (z = 0 and no active inequality with r_j >
-  0): n_p is a non-negative combination of active normals whose constraints hold with equality, so no point
-  satisfies them and p together (Farkas). A row with b = 0 and a violated bound is infeasible at once.
+  0): n_p = N r with r_j <= 0 on the active inequalities, so every point that satisfies the active
+  constraints has n_p'y <= r'c = n_p'y_now < c_p (Farkas): none satisfies them and p together. A row with
+  b = 0 and a violated bound is infeasible at once.
 
 It stops when no constraint is violated by more than ``TOL_PRIMAL``. There the KKT conditions hold: P z + q
 = A' lambda (stationarity, by construction: y - y0 = N u over the active set), lambda_i >= 0 at an active
@@ -33,6 +34,13 @@ lambda_i = 0 on the rows not active (complementarity: inactive rows have no mult
 <= A z <= up + TOL_PRIMAL (primal feasibility). As in services.controller.qp, the solution is accepted only
 if every row holds to the check tolerance (:func:`rows_hold`) and z is finite; the status codes are those
 of services.controller.step_kernels.STATUS: solved, infeasible, solver_failed, check_failed.
+
+Scope: the tolerances are absolute in row units, as the check's, for rows at the controller's scale (row
+norms up to about 1e2; the controller's are below 4). Nearly parallel rows, rows repeated, more rows active
+at the optimum than variables and rows nearly parallel to an equality are handled (tests/test_controller_qp.py);
+two equalities nearly parallel to each other (an angle below about 1e-7) make the intermediate multipliers
+huge and can end in a wrong "infeasible" (the backup then acts); the controller's equalities, the slack fixed
+at 0 and cbf's curvature row, are orthogonal.
 """
 
 from __future__ import annotations
