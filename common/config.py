@@ -164,14 +164,19 @@ class ControllerParams(_Base):
     obstacle before the barrier has to act); ``barrier`` is the thesis' nominal on the reference line, the
     barriers alone avoid. ``model``: ``declared`` keeps the car inside the set from which braking at the
     declared limit avoids everything (stopping distance in every barrier); ``ideal`` is the thesis' controller,
-    which assumes the car stops at once. ``solver``: the QP solver (DAQP dual active set, or OSQP).
+    which assumes the car stops at once. ``solver``: the QP solver for the QPs without a closed-form optimum:
+    ``active_set`` (default) the project's compiled dual active-set method (services.controller.qp_kernel),
+    called inside the compiled controller step; ``daqp`` DAQP's dual active set through Python; ``osqp`` ADMM.
+    The default was chosen by benchmarks/bench_controller.py: no failure on the feasible captured QPs (as
+    DAQP), a fifth of DAQP's time per solve through Python and under half a microsecond inside the step, and
+    about 6 % more closed-loop car-steps per second on four_cars, side by side in one run.
     """
 
     mode: Literal["cbf", "ihocbf", "lookahead", "clf_cbf"] = "clf_cbf"
     path_following: bool = True
     avoidance: Literal["plan", "barrier"] = "plan"
     model: Literal["declared", "ideal"] = "declared"
-    solver: Literal["active_set", "daqp", "osqp"] = "daqp"
+    solver: Literal["active_set", "daqp", "osqp"] = "active_set"
     alpha_p: Annotated[float, Meta(gt=0.0, le=1000.0)] = 3.0
     alpha_q: Annotated[float, Meta(gt=0.0, le=5.0)] = 1.0
     ihocbf_alpha1: Annotated[float, Meta(gt=0.0, le=1000.0)] = 2.0

@@ -142,6 +142,8 @@ CASES = [
     ("four_cars", ["controller.mode=ihocbf"], 0),
     ("follow", ["controller.avoidance=barrier"], 0),
     ("lab", ["controller.solver=osqp", "sim.speed_lag_s=0.3", "controller.alpha_p=20"], 0),
+    ("four_cars", ["controller.solver=daqp"], 0),
+    ("lab", ["controller.solver=daqp", "controller.mode=ihocbf"], 0),
     ("lab", ["controller.path_following=false", "vehicle.brake_max_mps2=1.5"], 6),
     ("lab", ["vehicle.ideal=true", "controller.avoidance=barrier", "controller.p_slack=10"], 0),
     ("four_cars", ["sim.state_period_s=0.0333", "sim.pose_noise_m=0.002", "sim.cmd_latency_ms=20"], 0),
