@@ -168,8 +168,8 @@ class ControllerParams(_Base):
     ``active_set`` (default) the project's compiled dual active-set method (services.controller.qp_kernel),
     called inside the compiled controller step; ``daqp`` DAQP's dual active set through Python; ``osqp`` ADMM.
     The default was chosen by benchmarks/bench_controller.py: no failure on the feasible captured QPs (as
-    DAQP), a fifth of DAQP's time per solve through Python and under half a microsecond inside the step, and
-    about 6 % more closed-loop car-steps per second on four_cars, side by side in one run.
+    DAQP), a third of DAQP's time per solve through Python and under half a microsecond inside the step, and
+    6-11 % more closed-loop car-steps per second on four_cars than DAQP (side by side, two runs).
     """
 
     mode: Literal["cbf", "ihocbf", "lookahead", "clf_cbf"] = "clf_cbf"
