@@ -29,6 +29,7 @@ KERNEL_MODULES = (
     "services/controller/kernels.py",
     "services/controller/step_kernels.py",
     "services/controller/qp.py",
+    "services/controller/qp_kernel.py",
     "services/sim/metrics.py",
 )
 

@@ -9,7 +9,8 @@ from pathlib import Path
 from common import kernel_cache as KC
 
 REPO = Path(__file__).resolve().parent.parent
-_NJIT = re.compile(r"^\s*@njit\b|=\s*njit\(", re.M)  # a decorated kernel, or a function compiled by a call
+# a kernel cached on disk: decorated, or a function compiled by a call (an uncached @njit writes nothing)
+_NJIT = re.compile(r"^\s*@njit\(cache=True\)|=\s*njit\(cache=True\)\(", re.M)
 
 
 def _uses_njit(path: Path) -> bool:

@@ -50,6 +50,10 @@ import math
 import numpy as np
 from numba import njit
 
+from common import kernel_cache
+
+kernel_cache.configure()  # before the decorators: this version's cache directory (common.kernel_cache)
+
 INF = 1e30  # bounds of at least this magnitude are "none"
 SOLVED, INFEASIBLE, SOLVER_FAILED, CHECK_FAILED = range(4)  # = step_kernels.STATUS[:4]
 TOL_PRIMAL = 1e-7  # largest row violation (row units) left at the solution: a tenth of the 1e-6 check
