@@ -393,26 +393,27 @@ def speed_profile(
     a = p + lead_m * e
     prev, nxt = np.roll(np.arange(n), 1), np.roll(np.arange(n), -1)
 
+    # The barrier circles as arrays, and each station's neighbours: (previous, itself, next) stacked.
+    cxy = np.array([(ox, oy) for ox, oy, _ in circles], dtype=float).reshape(-1, 2)
+    cr2 = np.array([R * R for _, _, R in circles], dtype=float)
+    idx3 = np.stack((prev, np.arange(n), nxt))  # (3, n)
+    e3, start3 = e[idx3], a[idx3]  # (3, n, 2)
+    rel3 = cxy[None, None, :, :] - start3[:, :, None, :]  # (3, n, C, 2)
+
     def rate_cap(vs: np.ndarray) -> np.ndarray:
         """alpha(h) / (-dh/ds) at every station for speeds vs (each station's h and its neighbours' at the
         station's own speed, so the difference is along s only)."""
         D = _stopping_distances(vs, dyn)
-        cap = np.full(n, np.inf)
-        hs = []
-        for idx in (prev, np.arange(n), nxt):
-            seg = D[:, None] * e[idx]
-            start = a[idx]
-            hk = []
-            for ox, oy, R in circles:
-                rel = np.array([ox, oy]) - start
-                t = np.clip(np.einsum("ij,ij->i", rel, seg) / np.maximum(D * D, 1e-12), 0.0, 1.0)
-                q = start + t[:, None] * seg - (ox, oy)
-                hk.append(np.einsum("ij,ij->i", q, q) - R * R)
-            end = start + seg
-            lat_e, hl_e, hr_e = _lateral(track, tree, end)
-            d_edge = np.minimum(hl_e - lat_e, hr_e + lat_e)
-            hk.append(d_edge * np.abs(d_edge) - boundary_clear_m**2)
-            hs.append(np.array(hk))
+        seg = D[None, :, None] * e3  # (3, n, 2): the braking segment at each of the three stations
+        # Each circle's h on the segment: the squared distance from its centre to the nearest point, minus R^2.
+        t = np.clip(np.einsum("kicj,kij->kic", rel3, seg) / np.maximum(D * D, 1e-12)[None, :, None], 0.0, 1.0)
+        q = start3[:, :, None, :] + t[..., None] * seg[:, :, None, :] - cxy[None, None, :, :]
+        h_circles = np.einsum("kicj,kicj->kic", q, q) - cr2  # (3, n, C)
+        end = (start3 + seg).reshape(-1, 2)
+        lat_e, hl_e, hr_e = _lateral(track, tree, end)
+        d_edge = np.minimum(hl_e - lat_e, hr_e + lat_e).reshape(3, n)
+        h_edge = d_edge * np.abs(d_edge) - boundary_clear_m**2
+        hs = np.concatenate((np.moveaxis(h_circles, 2, 1), h_edge[:, None, :]), axis=1)  # (3, C + 1, n)
         h_prev, h, h_next = hs
         dh = (h_next - h_prev) / (2 * ds)
         falling = (dh < 0) & (h > 0)
