@@ -42,7 +42,15 @@ sys.path.insert(0, str(REPO))
 from common import keys  # noqa: E402
 from common.bus import open_bus  # noqa: E402
 from common.config import load_scenario, to_json  # noqa: E402
-from common.messages import CarCommand, CarState, Decoder, ScenarioAnnouncement, TimingRecord, encode  # noqa: E402
+from common.messages import (  # noqa: E402
+    CarCommand,
+    CarState,
+    Decoder,
+    ScenarioAnnouncement,
+    TimingRecord,
+    WorldStates,
+    encode,
+)
 
 
 def free_port() -> int:
@@ -191,7 +199,8 @@ def capacity(n_cars: int, rate_hz: float, duration_s: float) -> dict:
 
 
 def service_cpu(scenario: str = "four_cars", states: int = 3000) -> dict:
-    """CPU per own state of a ControllerNode fed every car's states on the in-memory bus (see docstring)."""
+    """CPU per own state of a ControllerNode fed every car's states on the in-memory bus, one WorldStates per sample
+    as the sim sends them (see docstring)."""
     from common.bus import InMemoryHub
     from common.geometry import build_track
     from common.timing import ManualClock
@@ -226,27 +235,39 @@ def service_cpu(scenario: str = "four_cars", states: int = 3000) -> dict:
             row.append((keys.car_state(c.id), c.id, x, y, th))
         payloads.append(row)
 
-    def feed(rows: list, publish: bool = True) -> None:
-        for k, row in enumerate(rows, start=1):
+    def feed(rows: list, first_seq: int, publish: bool = True) -> None:
+        for k, row in enumerate(rows, start=first_seq):
             t = clock.now_ns()
-            for key, cid, x, y, th in row:
-                st = CarState(car_id=cid, seq=k, x_m=x, y_m=y, theta_rad=th, v_mps=0.3, omega_radps=0.0,
-                              t_acquired_ns=t, t_processed_ns=t, source="sim", publisher_id="bench/1")  # fmt: skip
-                if publish:
-                    feeder.publish(key, encode(st))
-                else:
-                    encode(st)
+            sts = tuple(
+                CarState(
+                    car_id=cid,
+                    seq=k,
+                    x_m=x,
+                    y_m=y,
+                    theta_rad=th,
+                    v_mps=0.3,
+                    omega_radps=0.0,
+                    t_acquired_ns=t,
+                    t_processed_ns=t,
+                    source="sim",
+                    publisher_id="bench/1",
+                )  # fmt: skip
+                for _, cid, x, y, th in row
+            )
+            payload = encode(WorldStates(states=sts, seq=k, t_published_ns=t, publisher_id="bench/2"))
+            if publish:
+                feeder.publish(keys.world_states(), payload)
             if publish:
                 clock.advance_ns(10_000_000)
                 node.tick()
 
-    feed(payloads[:200])  # warm up
+    feed(payloads[:200], 1)  # warm up
     step_ns[0] = 0
     c0 = time.process_time_ns()
-    feed(payloads[200:])
+    feed(payloads[200:], 201)
     total_ns = time.process_time_ns() - c0
     c0 = time.process_time_ns()
-    feed(payloads[200:], publish=False)  # what making the states costs the feeder itself
+    feed(payloads[200:], 201, publish=False)  # what making the states costs the feeder itself
     total_ns -= time.process_time_ns() - c0
     n = states - 200
     return {
@@ -256,6 +277,7 @@ def service_cpu(scenario: str = "four_cars", states: int = 3000) -> dict:
         "cpu_ms_per_own_state": total_ns / 1e6 / n,
         "step_ms_per_own_state": step_ns[0] / 1e6 / n,
         "answered": node.steps,
+        "neighbours_seen": len(node._others),
     }
 
 
