@@ -213,7 +213,7 @@ class ControllerNode:
     def close(self) -> None:
         with self._lock:
             self._started = False
-        own_sub, self._own_sub = self._own_sub, None
+            own_sub, self._own_sub = self._own_sub, None
         for s in [*self._subs, *([own_sub] if own_sub is not None else [])]:
             s.close()
         self._subs.clear()
@@ -419,17 +419,25 @@ class ControllerNode:
         longer lists this car). Outside the lock: a subscription closes after its running callbacks."""
         if self.cfg.neighbours != "world" or not self._started:
             return
+        closing: Subscription | None = None
         with self._lock:
             quiet_ns = self.clock.monotonic_ns() - self._own_world_mono_ns
             if self._own_from_world and quiet_ns > OWN_FROM_WORLD_FALLBACK_S * 1e9:
                 self._own_from_world = False
-                log.info("car %s: own state from %s again (no WorldStates carry it)", self.cfg.car_id, "its key")
-            via_world, sub = self._own_from_world, self._own_sub
-        if via_world and sub is not None:
-            self._own_sub = None
-            sub.close()
-        elif not via_world and sub is None:
-            self._own_sub = self.bus.subscribe(keys.car_state(self.cfg.car_id), self._on_state)
+                log.info("car %s: own state from its key again (no WorldStates carry it)", self.cfg.car_id)
+            if self._own_from_world:
+                closing, self._own_sub = self._own_sub, None
+            opening = not self._own_from_world and self._own_sub is None
+        if closing is not None:
+            closing.close()
+        if opening:
+            sub = self.bus.subscribe(keys.car_state(self.cfg.car_id), self._on_state)
+            with self._lock:
+                kept = self._started and self._own_sub is None
+                if kept:
+                    self._own_sub = sub
+            if not kept:  # (closed meanwhile, or opened by another tick)
+                sub.close()
 
     # ------------------------------------------------------------------------------------------- solve
     def state_period_ns(self) -> float | None:
