@@ -251,7 +251,7 @@ def service_cpu(scenario: str = "four_cars", states: int = 3000) -> dict:
                     t_processed_ns=t,
                     source="sim",
                     publisher_id="bench/1",
-                )  # fmt: skip
+                )
                 for _, cid, x, y, th in row
             )
             payload = encode(WorldStates(states=sts, seq=k, t_published_ns=t, publisher_id="bench/2"))

@@ -15,10 +15,10 @@ module calls it first).
 
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import os
-import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -33,10 +33,7 @@ KERNEL_MODULES = (
     "services/sim/metrics.py",
 )
 
-_IMPORT = re.compile(
-    r"^\s*(?:from\s+((?:common|services)(?:\.\w+)*)\s+import\s+\(?([\w, ]*)|import\s+((?:common|services)(?:\.\w+)+))",
-    re.M,
-)
+_PROJECT = ("common", "services")  # the project's top-level packages
 
 
 def _module_file(root: Path, dotted: str) -> Path | None:
@@ -54,11 +51,16 @@ def kernel_sources(root: Path = ROOT) -> list[Path]:
     for rel in KERNEL_MODULES:
         path = root / rel
         files.add(path)
-        for m in _IMPORT.finditer(path.read_text(encoding="utf-8")):
-            pkg, names, plain = m.group(1), m.group(2), m.group(3)
-            candidates = [plain] if plain else [pkg] + [f"{pkg}.{n.split()[0]}" for n in names.split(",") if n.strip()]
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                # the module, and each name that is itself a module (``from common import models``)
+                candidates = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+            elif isinstance(node, ast.Import):
+                candidates = [a.name for a in node.names]
+            else:
+                continue
             for dotted in candidates:
-                f = _module_file(root, dotted)
+                f = _module_file(root, dotted) if dotted.split(".")[0] in _PROJECT else None
                 if f is not None and f.name != "__init__.py":
                     files.add(f)
     return sorted(files)

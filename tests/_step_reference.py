@@ -80,18 +80,9 @@ def _ref_rollout(v0: float, d0: float, l_m: float, b: float, tau: float, tau_d: 
         else:
             k = 0.0
             dth = 0.0
-        ds = s - s_prev
-        if dth != 0.0:  # the heading as (cos, sin), turned by half a piece twice (K._integrate_path)
-            half = 0.5 * dth
-            ch, sh = math.cos(half), math.sin(half)
-            sinc = sh / half if abs(half) > 1e-12 else 1.0
-            cm, sm = c * ch - sn * sh, sn * ch + c * sh
-            cx += ds * sinc * cm
-            cy += ds * sinc * sm
-            c, sn = cm * ch - sm * sh, sm * ch + cm * sh
-        else:
-            cx += ds * c
-            cy += ds * sn
+        dx, dy, c, sn = K.arc_piece(c, sn, s - s_prev, dth)  # (the piece's geometry, as K._integrate_path)
+        cx += dx
+        cy += dy
         px[i] = cx + l_m * c
         py[i] = cy + l_m * sn
         s_prev = s

@@ -42,6 +42,15 @@ def test_the_digest_covers_the_kernels_and_what_they_import_and_nothing_else(tmp
     # kernels.py compiles common.models' functions and reads its constants; metrics reads common.track's.
     assert {"common/models.py", "common/track.py", *KC.KERNEL_MODULES} <= covered
     assert "services/sim/core.py" not in covered  # it calls the kernels but none of them read it
+    # however the import is written (parenthesised over lines, aliased)
+    k = tmp_path / "services/controller/kernels.py"
+    text = k.read_text(encoding="utf-8")
+    assert "from common import models as _models\n" in text
+    k.write_text(
+        text.replace("from common import models as _models\n", "from common import (\n    models as _models,\n)\n")
+    )
+    assert "common/models.py" in {p.relative_to(tmp_path).as_posix() for p in KC.kernel_sources(tmp_path)}
+    k.write_text(text, encoding="utf-8")
     before = KC.sources_digest.__wrapped__(tmp_path)
     for rel in ("common/models.py", "services/controller/kernels.py"):
         p = tmp_path / rel

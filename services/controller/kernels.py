@@ -79,6 +79,20 @@ def _backup_curvatures(d0: float, tau_d: float, L: float, T: float, grid: np.nda
 
 
 @njit(cache=True)
+def arc_piece(c: float, sn: float, ds: float, dth: float) -> tuple[float, float, float, float]:
+    """One piece of a path from heading (cos, sin) = (c, sn): length ds (m), turning dth (rad). Returns the
+    chord (dx, dy) = ds sinc(dth / 2) (cos, sin)(theta + dth / 2) and the new heading (cos, sin)(theta + dth),
+    the heading turned by half the piece twice (two transcendental calls a piece)."""
+    if dth == 0.0:
+        return ds * c, ds * sn, c, sn
+    half = 0.5 * dth
+    ch, sh = math.cos(half), math.sin(half)
+    sinc = sh / half if abs(half) > 1e-12 else 1.0
+    cm, sm = c * ch - sn * sh, sn * ch + c * sh  # the mean heading, theta + dtheta / 2
+    return ds * sinc * cm, ds * sinc * sm, cm * ch - sm * sh, sm * ch + cm * sh
+
+
+@njit(cache=True)
 def _integrate_path(s: np.ndarray, k: np.ndarray, tau_d: float, l_m: float, px: np.ndarray, py: np.ndarray,
                     every: int) -> None:  # fmt: skip
     """The barrier point's path in the car frame from the distances s_i and curvatures k_i: the heading turns
@@ -86,9 +100,9 @@ def _integrate_path(s: np.ndarray, k: np.ndarray, tau_d: float, l_m: float, px: 
     along the chord of the piece's arc (dist sinc(dtheta / 2) along the mean heading, no cancellation as
     dtheta -> 0), and the point is l_m ahead of it. Writes px, py at every ``every``-th instant.
 
-    The heading is carried as (cos theta, sin theta) and turned by half a piece twice per piece (to the mean
-    heading, then to the next): two transcendental calls a piece instead of five, the same path to a few ulps
-    (cos^2 + sin^2 drifts from 1 by about 1e-16 a piece)."""
+    The heading is carried as (cos theta, sin theta) and turned piece by piece (arc_piece): two transcendental
+    calls a piece instead of five, the same path to a few ulps (cos^2 + sin^2 drifts from 1 by about 1e-16 a
+    piece)."""
     c = 1.0  # cos theta
     sn = 0.0  # sin theta
     cx = 0.0
@@ -98,17 +112,9 @@ def _integrate_path(s: np.ndarray, k: np.ndarray, tau_d: float, l_m: float, px: 
     for i in range(1, s.size):
         ds = s[i] - s[i - 1]
         dth = 0.5 * ds * (k[i - 1] + k[i]) if tau_d > 0.0 else 0.0
-        if dth != 0.0:
-            half = 0.5 * dth
-            ch, sh = math.cos(half), math.sin(half)
-            sinc = sh / half if abs(half) > 1e-12 else 1.0
-            cm, sm = c * ch - sn * sh, sn * ch + c * sh  # the mean heading, theta + dtheta / 2
-            cx += ds * sinc * cm
-            cy += ds * sinc * sm
-            c, sn = cm * ch - sm * sh, sm * ch + cm * sh
-        else:
-            cx += ds * c
-            cy += ds * sn
+        dx, dy, c, sn = arc_piece(c, sn, ds, dth)
+        cx += dx
+        cy += dy
         if i % every == 0:
             px[i] = cx + l_m * c
             py[i] = cy + l_m * sn
