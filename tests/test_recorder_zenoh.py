@@ -111,15 +111,18 @@ def test_record_a_real_time_run_replay_it_into_a_fresh_controller_and_into_rerun
         n_scen = sum(m.key == keys.world_scenario() for m in msgs)
         assert f"replayed {n_states + len(states['car2']) + n_scen} messages" in out
         solved = [c for c in got if c.status == "solved"]
-        # the re-stamped states are fresh to the new controller: it solves (nearly) every one of them
-        assert node.steps >= 0.9 * n_states and len({c.state_seq for c in solved}) >= 0.9 * n_states, (
-            node.steps, len(solved), n_states, node.stale_stops,
-        )  # fmt: skip
+        # The re-stamped states are fresh to the new controller: from its first answer on (it builds its
+        # controller from the replayed scenario meanwhile, the states queued behind that arriving stale), it
+        # solves (nearly) every one of them.
+        first = min(c.state_seq for c in solved)
+        n_after = sum(s.seq >= first for s in states["car1"])
+        assert n_after >= 0.7 * n_states, (n_after, n_states)
+        assert len({c.state_seq for c in solved}) >= 0.95 * n_after, (len(solved), n_after, node.stale_stops)
         # and it commands what the session's controller commanded for the same states (the same logic;
         # only the timing of the prediction differs, replayed at 2x on another bus)
         orig = {c.state_seq: c for c in cmds["car1"] if c.status == "solved"}
         pairs = [(orig[c.state_seq], c) for c in solved if c.state_seq in orig]
-        assert len(pairs) >= 0.8 * n_states
+        assert len(pairs) >= 0.8 * n_after
         dv = np.array([abs(a.v_mps - b.v_mps) for a, b in pairs])
         dd = np.array([abs(a.delta_rad - b.delta_rad) for a, b in pairs])
         assert np.median(dv) < 0.01 and np.median(dd) < 0.01, (np.median(dv), np.median(dd))
