@@ -338,6 +338,23 @@ def test_each_state_of_a_world_message_is_judged_and_the_own_entry_is_not_taken(
     assert own_known is not None and math.dist((own_known.state.x_m, own_known.state.y_m), (x, y)) > 0.5
 
 
+def test_states_sharing_a_stamp_in_a_world_message_share_its_verdict_and_each_drop_is_counted() -> None:
+    r = _Rig(neighbours="world")
+    r.run(0.3)
+    t = r.clock.now_ns()
+    x, y, th = r.track.station(1.5)
+    ahead = t + 10 * YEAR_NS
+    r.world(
+        _state("car2", 1000, 50.0, 50.0, 0.0, ahead, "simsession/3"),
+        _state("car2", 1001, 50.0, 50.0, 0.0, ahead, "simsession/3"),  # the stamp just judged: dropped too
+        _state("car2", 1002, x, y, th, t, "simsession/3"),  # another stamp: judged on its own, kept
+        _state("car2", 1003, 50.0, 50.0, 0.0, ahead, "simsession/3"),  # the far stamp again, after a good one
+    )
+    assert r.node.counters["future_stamp"] == 3, r.node.counters
+    known = r.node._others["car2"]
+    assert known.state.seq == 1002 and known.t_local_ns == t
+
+
 def test_own_states_without_world_states_warn_that_the_other_cars_are_not_seen(
     caplog: pytest.LogCaptureFixture,
 ) -> None:

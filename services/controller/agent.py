@@ -169,12 +169,25 @@ class ControlAgent:
         through :meth:`neighbour` at ``now_ns``); records the command sent."""
         obs = self.predicted_own(now_ns)
         self.last_prediction = (now_ns + self.cmd_latency_ns, obs)
-        nbs = [self.neighbour(o, now_ns) for o in others] if neighbours is None else neighbours
+        nbs = self._neighbours_in_reach(obs, others, now_ns) if neighbours is None else neighbours
         dt = self.hold_s(now_ns)
         self.last_solve_ns = now_ns
         res = self.ctrl.step(obs, nbs, dt)
         self.steps += 1
         return res
+
+    def _neighbours_in_reach(self, obs: Observation, others: list[StateSample], now_ns: int) -> list[Neighbour]:
+        """:meth:`neighbour` of every other car but those the step leaves out anyway
+        (SafetyController.beyond_car_rows; with twenty cars on a track, most), in the order given. A car is
+        moved on by |v| |dt| at most (:meth:`neighbour`), the slack allowed for its position."""
+        beyond = self.ctrl.beyond_car_rows
+        t_to_ns = now_ns + self.cmd_latency_ns
+        out = []
+        for o in others:
+            slack_m = abs(o.v_mps) * abs(t_to_ns - o.t_acquired_ns) / 1e9 if self.predict else 0.0
+            if not beyond(obs, o.x_m, o.y_m, o.v_mps, slack_m):
+                out.append(self.neighbour(o, now_ns))
+        return out
 
     def record(self, t_sent_ns: int, res: ControlResult) -> None:
         """Remember a published command (for prediction): it takes effect after the command latency."""

@@ -362,6 +362,9 @@ class SafetyController:
         self._args_rest += (self._rows, self._kind, self._act, self._ctx)
         self._sensing = c.sensing_radius_m
         self._kdyn = (dyn.brake_max_mps2, dyn.speed_lag_s, dyn.steer_lag_s, dyn.wheelbase_m)
+        # car_rows' reach beyond the two stopping distances (m), and the stopping distance it uses (in Python)
+        self._car_reach_m = prm[SK.P_R_CAR] + prm[SK.P_SENSING] + prm[SK.P_L_M] + 0.05
+        self._stop_args = (float(prm[SK.P_B_MAX]), float(prm[SK.P_TAU_V]))
 
     # ------------------------------------------------------------------------------------------- setup
     def _boundary_vertices(self, track: Track) -> None:
@@ -418,6 +421,18 @@ class SafetyController:
         """The last assembled QP as dense arrays (P, q, A, l, u): min 1/2 z'Pz + q'z s.t. l <= Az <= u.
         Infinite bounds are +-1e30. For tests and the solver baseline; not used in the step."""
         return self._P.copy(), self._q.copy(), self._A.copy(), self._l.copy(), self._u.copy()
+
+    def beyond_car_rows(self, obs: Observation, x_m: float, y_m: float, v_mps: float, slack_m: float) -> bool:
+        """Whether another car reported at (x_m, y_m) with speed v_mps, whose position in the step may differ
+        from that by up to slack_m (it is moved on to when the command takes effect), is certainly one that
+        :meth:`step` leaves out (car_rows in services.controller.step_kernels drops a car farther than
+        D + D_j + r_car + sensing + l_m + 0.05 m, D and D_j the stopping distances of the two): then leaving it
+        out of the neighbours passed changes nothing, and costs nothing. The stopping distance is car_rows' own
+        function (the braking path's length is the same number up to rounding, hence the 1e-6 m)."""
+        b, tau = self._stop_args
+        stop = SK.stop_distance.py_func
+        reach = stop(obs.v_mps, b, tau) + stop(abs(v_mps), b, tau) + self._car_reach_m + 1e-6
+        return math.hypot(x_m - obs.x_m, y_m - obs.y_m) - slack_m > reach
 
     def active_circles(self, res: ControlResult) -> tuple[tuple[float, float], ...]:
         """Centres (x, y) of the circles whose barrier rows are active in ``res`` (the last step)."""

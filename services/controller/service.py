@@ -61,7 +61,7 @@ from common.messages import (
 )
 from common.models import car_dynamics
 from common.timing import Clock, WallClock
-from common.trust import DROP_VERDICTS, SCENARIO_HOLD_NS, SCENARIO_MAX_SEQ_JUMP, SourceGate, StampGuard, Verdict
+from common.trust import DROP_VERDICTS, SCENARIO_HOLD_NS, SCENARIO_MAX_SEQ_JUMP, Judged, SourceGate, StampGuard, Verdict
 from services.controller.agent import ControlAgent, StateSample
 from services.controller.core import KIND_NAMES, ControlResult, SafetyController
 
@@ -389,18 +389,27 @@ class ControllerNode:
                 return
             self._world_quiet_since_ns, self._world_silence_warned = mono, False
             mine: tuple[CarState, int] | None = None
+            # The states of one sample share their stamp: the sender's clock is judged once per distinct stamp
+            # of the message (one reading of it), and a state with the stamp just judged takes that verdict (a
+            # dropped one still counted).
+            stamp: int | None = None
+            judged: Judged | None = None
             for st in msg.states:
                 if st.car_id not in self._car_ids and st.car_id != self.cfg.car_id:
                     self._drops[UNKNOWN_CAR] += 1
                     continue
-                judged = self._guard.check(source, st.t_acquired_ns, t_recv, mono)
-                if judged.resynced:
-                    log.warning(
-                        "car %s: world states from %s: its clock stepped; re-synchronised (offset %.3f s)",
-                        self.cfg.car_id,
-                        msg.publisher_id or "an unnamed publisher",
-                        self._guard.offset_ns(source) / 1e9,
-                    )
+                if judged is None or st.t_acquired_ns != stamp:
+                    stamp = st.t_acquired_ns
+                    judged = self._guard.check(source, stamp, t_recv, mono)
+                    if judged.resynced:
+                        log.warning(
+                            "car %s: world states from %s: its clock stepped; re-synchronised (offset %.3f s)",
+                            self.cfg.car_id,
+                            msg.publisher_id or "an unnamed publisher",
+                            self._guard.offset_ns(source) / 1e9,
+                        )
+                elif judged.verdict is not Verdict.OK:
+                    self._guard.counts[judged.verdict] += 1
                 if judged.verdict is not Verdict.OK:
                     continue
                 if st.car_id == self.cfg.car_id:
