@@ -12,7 +12,9 @@ again by every backend, the compiled active-set method, DAQP and OSQP, against C
 reference: time and failures on feasible QPs (the active-set method also timed inside compiled code, where
 the controller step calls it, without the Python call). The cvxpy baselines solve the very QPs the
 controller assembled, in the same run. The closed loop runs with each solver in turn, interleaved
-(``--repeats`` rounds; the best of each), so that the machine's load falls on both alike.
+(``--repeats`` rounds; the best of each), so that the machine's load falls on both alike. ``after_idle``: the
+same step timed after a 10 ms sleep (what a controller process does between 100 Hz states) and at once after
+it, side by side: what waiting costs the step on this machine.
 Targets (2-core machine): <= 40 us median and <= 150 us p99 per car step, >= 100x faster than cvxpy
 rebuilt per step, >= 20,000 closed-loop car-steps per second on one core for four_cars (default solver).
 """
@@ -116,6 +118,57 @@ def replay(name: str) -> dict:
         "solver_steps_median_us": float(np.median(s)),
         "solver_steps_p99_us": float(np.percentile(s, 99)),
         "_qps": qps,
+    }
+
+
+def after_idle(name: str = "four_cars", n: int = 300, idle_s: float = 0.01) -> dict:
+    """The same step after the process slept ``idle_s`` (as a controller waits between 100 Hz states) and
+    again at once: car 0's states of a closed-loop run, each stepped twice from the same memory, so the two
+    figures differ only in what the machine kept warm (caches, predictors, the core's state) over the wait."""
+    sc = load_scenario(name)
+    res = simulate(sc, duration_s=min(n * sc.sim.dt_s + 1.0, 60.0))
+    track = build_track(sc.track)
+    obstacles = place_obstacles(track, sc.obstacles)
+    car = sc.cars[0]
+    ctrl = SafetyController(
+        track,
+        car,
+        sc.vehicle,
+        sc.controller,
+        obstacles,
+        max_neighbours=len(sc.cars) - 1,
+        dynamics=car_dynamics(sc.vehicle, sc.sim),
+    )
+    tr = res.traces[car.id]
+    others = [res.traces[c.id] for c in sc.cars[1:]]
+    cold: list[list[float]] = [[], []]  # wall, CPU (us)
+    warm: list[list[float]] = [[], []]
+    for k in range(min(n, len(tr["t"]) - 1)):
+        nbs = [
+            Neighbour(o["x"][k], o["y"][k], o["v"][k] * math.cos(o["theta"][k]),
+                      o["v"][k] * math.sin(o["theta"][k]), o["delta_actual"][k], o["theta"][k])
+            for o in others
+            if k < len(o["t"]) - 1
+        ]  # fmt: skip
+        obs = Observation(tr["x"][k], tr["y"][k], tr["theta"][k], tr["v"][k])
+        hint = ctrl.mem.hint
+        for out, sleep in ((cold, True), (warm, False)):
+            ctrl.mem.delta, ctrl.mem.hint = tr["delta_actual"][k], hint
+            if sleep:
+                time.sleep(idle_s)
+            c0 = time.thread_time_ns()
+            t0 = time.perf_counter_ns()
+            ctrl.step(obs, nbs, sc.sim.dt_s)
+            out[0].append((time.perf_counter_ns() - t0) / 1e3)
+            out[1].append((time.thread_time_ns() - c0) / 1e3)
+    return {
+        "scenario": name,
+        "idle_s": idle_s,
+        "steps": len(cold[0]),
+        "after_idle_median_us": float(np.median(cold[0])),
+        "after_idle_cpu_median_us": float(np.median(cold[1])),
+        "at_once_median_us": float(np.median(warm[0])),
+        "at_once_cpu_median_us": float(np.median(warm[1])),
     }
 
 
@@ -269,6 +322,7 @@ def main() -> int:
     cvx = cvxpy_baseline(four["_qps"], args.cvxpy_steps, rebuild=True)
     cvx_param = cvxpy_baseline(four["_qps"], args.cvxpy_steps, rebuild=False)
     solvers = solvers_on_captured(one["_qps"] + four["_qps"])
+    idle = after_idle()
     rates = closed_loop_rates("lab", SOLVERS, args.repeats) + closed_loop_rates("four_cars", SOLVERS, args.repeats)
     rate = {(r["scenario"], r["solver"]): r for r in rates}
     for r in (one, four):
@@ -284,6 +338,7 @@ def main() -> int:
         "speedup_vs_cvxpy_parametrised_all_steps": cvx_param["median_us"] / four["step_median_us"],
         "default_solver": default,
         "closed_loop": rates,
+        "after_idle": idle,
         "targets": {
             "step_median_us<=40": max(one["step_median_us"], four["step_median_us"]) <= 40,
             "step_p99_us<=150": max(one["step_p99_us"], four["step_p99_us"]) <= 150,
@@ -302,6 +357,11 @@ def main() -> int:
             f"a solver needed on {100 * r['solver_called_fraction']:.0f}% of steps, "
             f"those: median {r['solver_steps_median_us']:.0f} us, p99 {r['solver_steps_p99_us']:.0f} us"
         )
+    print(
+        f"{idle['scenario']} car 0, the same step after {1e3 * idle['idle_s']:.0f} ms idle / at once "
+        f"({idle['steps']} states): median {idle['after_idle_median_us']:.0f} / {idle['at_once_median_us']:.0f} us "
+        f"(CPU {idle['after_idle_cpu_median_us']:.0f} / {idle['at_once_cpu_median_us']:.0f} us)"
+    )
     for name in SOLVERS:
         sv = solvers[name]
         inside = (
