@@ -32,7 +32,7 @@ def test_leaving_out_the_cars_beyond_reach_changes_no_command_and_no_row() -> No
 
     rng = np.random.default_rng(11)
     filtered, full = agent(), agent()
-    reach_extra = filtered.ctrl._car_reach_m
+    reach_extra = filtered.ctrl._car_reach_m  # (r_car + sensing + l_m + 0.05)
     left_out = kept_near_edge = 0
     now = 10**12
     for trial in range(400):

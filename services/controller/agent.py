@@ -178,14 +178,14 @@ class ControlAgent:
 
     def _neighbours_in_reach(self, obs: Observation, others: list[StateSample], now_ns: int) -> list[Neighbour]:
         """:meth:`neighbour` of every other car but those the step leaves out anyway
-        (SafetyController.beyond_car_rows; with twenty cars on a track, most), in the order given. A car is
-        moved on by |v| |dt| at most (:meth:`neighbour`), the slack allowed for its position."""
-        beyond = self.ctrl.beyond_car_rows
+        (SafetyController.car_rows_reach_m; with twenty cars on a track, most), in the order given. A car is
+        moved on by |v| |dt| at most (:meth:`neighbour`), the slack allowed for its reported position."""
+        reach = self.ctrl.car_rows_reach_m(obs.v_mps)
         t_to_ns = now_ns + self.cmd_latency_ns
         out = []
         for o in others:
             slack_m = abs(o.v_mps) * abs(t_to_ns - o.t_acquired_ns) / 1e9 if self.predict else 0.0
-            if not beyond(obs, o.x_m, o.y_m, o.v_mps, slack_m):
+            if math.hypot(o.x_m - obs.x_m, o.y_m - obs.y_m) - slack_m <= reach(o.v_mps):
                 out.append(self.neighbour(o, now_ns))
         return out
 

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, cast
 
@@ -422,17 +423,16 @@ class SafetyController:
         Infinite bounds are +-1e30. For tests and the solver baseline; not used in the step."""
         return self._P.copy(), self._q.copy(), self._A.copy(), self._l.copy(), self._u.copy()
 
-    def beyond_car_rows(self, obs: Observation, x_m: float, y_m: float, v_mps: float, slack_m: float) -> bool:
-        """Whether another car reported at (x_m, y_m) with speed v_mps, whose position in the step may differ
-        from that by up to slack_m (it is moved on to when the command takes effect), is certainly one that
-        :meth:`step` leaves out (car_rows in services.controller.step_kernels drops a car farther than
-        D + D_j + r_car + sensing + l_m + 0.05 m, D and D_j the stopping distances of the two): then leaving it
-        out of the neighbours passed changes nothing, and costs nothing. The stopping distance is car_rows' own
-        function (the braking path's length is the same number up to rounding, hence the 1e-6 m)."""
+    def car_rows_reach_m(self, v_mps: float) -> Callable[[float], float]:
+        """How far (m) another car at speed v_j may be from this car at speed ``v_mps`` for :meth:`step` to
+        give it a row: car_rows (services.controller.step_kernels) drops a car farther than
+        D + D_j + r_car + sensing + l_m + 0.05 m, D and D_j the stopping distances of the two, so leaving such
+        a car out of the neighbours passed changes nothing. Returns v_j -> that distance, with car_rows' own
+        stopping distance (the braking path's length it uses is the same number up to rounding: + 1e-6 m)."""
         b, tau = self._stop_args
         stop = SK.stop_distance.py_func
-        reach = stop(obs.v_mps, b, tau) + stop(abs(v_mps), b, tau) + self._car_reach_m + 1e-6
-        return math.hypot(x_m - obs.x_m, y_m - obs.y_m) - slack_m > reach
+        own_m = stop(v_mps, b, tau) + self._car_reach_m + 1e-6
+        return lambda v_j: own_m + stop(abs(v_j), b, tau)
 
     def active_circles(self, res: ControlResult) -> tuple[tuple[float, float], ...]:
         """Centres (x, y) of the circles whose barrier rows are active in ``res`` (the last step)."""
