@@ -40,7 +40,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, cast
+from typing import Any, Literal, cast
 
 from common import keys
 from common.bus import Bus, LivelinessToken, Subscription
@@ -272,6 +272,7 @@ class ControllerNode:
             log.error("%s", self.errors[-1])
             return
         track = build_track(sc.track)
+        plans: dict[tuple[Any, ...], Any] = {}  # the warm-up's controller reuses the real one's plan (~25 ms)
 
         def make() -> SafetyController:
             return SafetyController(
@@ -282,6 +283,7 @@ class ControllerNode:
                 place_obstacles(track, sc.obstacles),
                 max_neighbours=len(sc.cars) - 1,
                 dynamics=car_dynamics(sc.vehicle, sc.sim),
+                plans=plans,
             )
 
         ctrl = make()
