@@ -9,7 +9,9 @@ Used by the controller service (services.controller.service, over a bus) and by 
   the car is executing meanwhile; neighbours move on at their measured velocity;
 * between slow states (a 30 fps camera) the controller solves again from the newest state predicted
   forward, at most every ``control_period_ns``, so the car is not driven open-loop for a whole frame;
-* the step's hold time is the time since the previous solve (the car keeps a command until the next one).
+* the step's hold time is the time since the previous solve (the car keeps a command until the next one);
+* other cars the step would give no row (farther than both stopping distances and the sensing reach) are
+  not made into neighbours at all: the same command, less work with many cars.
 """
 
 from __future__ import annotations
