@@ -187,7 +187,8 @@ class ControlAgent:
         out = []
         for o in others:
             slack_m = abs(o.v_mps) * abs(t_to_ns - o.t_acquired_ns) / 1e9 if self.predict else 0.0
-            if math.hypot(o.x_m - obs.x_m, o.y_m - obs.y_m) - slack_m <= reach(o.v_mps):
+            # (written so that a NaN anywhere keeps the car: the step then judges it as before)
+            if not math.hypot(o.x_m - obs.x_m, o.y_m - obs.y_m) - slack_m > reach(o.v_mps):
                 out.append(self.neighbour(o, now_ns))
         return out
 
