@@ -78,3 +78,19 @@ def test_leaving_out_the_cars_beyond_reach_changes_no_command_and_no_row() -> No
         now += 10_000_000
     assert left_out > 300  # the filter does leave cars out
     assert kept_near_edge > 300  # and cars within reach were kept and compared
+
+
+def test_a_car_whose_state_has_a_nan_is_kept_for_the_step_to_judge() -> None:
+    sc = load_scenario("lab")
+    track = build_track(sc.track)
+    ctrl = SafetyController(track, sc.cars[0], sc.vehicle, sc.controller, [], max_neighbours=3,
+                            dynamics=car_dynamics(sc.vehicle, sc.sim))  # fmt: skip
+    ag = ControlAgent(ctrl, predict=True, cmd_latency_ns=LAT_NS)
+    x, y, th = track.station(0.5)
+    ag.accept(StateSample("car1", 1, x, y, th, 0.3, 0.0, 10**12))
+    obs = ag.predicted_own(10**12)
+    far = StateSample("o1", 1, x + 30.0, y, th, 0.3, 0.0, 10**12)
+    nan_speed = far._replace(car_id="o2", v_mps=math.nan)
+    nan_place = far._replace(car_id="o3", x_m=math.nan)
+    kept = ag._neighbours_in_reach(obs, [far, nan_speed, nan_place], 10**12)
+    assert len(kept) == 2 and all(not math.isfinite(nb.vx_mps) or not math.isfinite(nb.x_m) for nb in kept)
