@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from itertools import chain
 from typing import Any
 
 import msgspec
@@ -20,6 +21,7 @@ import numpy as np
 
 from common.config import CarConfig, Scenario, load_scenario, replace
 from common.geometry import Circle, Track, random_obstacle_layout
+from common.models import PlantState
 from services.controller.agent import ControlAgent, StateSample
 from services.controller.core import ControlResult, Neighbour, SafetyController
 from services.sim.metrics import CarMetrics, MetricParams, thesis_score  # noqa: F401  (re-exported)
@@ -45,6 +47,7 @@ TRACE_FIELDS = (
 STALE_STATE_MS = 100.0  # own state older than this: stop (as the controller service does)
 NEIGHBOUR_STALE_MS = 500.0
 CONTROL_PERIOD_MS = 15.0
+_tuple_new = tuple.__new__
 
 
 @dataclass
@@ -54,7 +57,7 @@ class CarRun:
     cfg: CarConfig
     controller: SafetyController
     agent: ControlAgent
-    trace: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in TRACE_FIELDS})
+    trace: dict[str, np.ndarray] = field(default_factory=dict)  # (filled at the end of the run)
     last: ControlResult | None = None
     last_ctl: tuple[float, ...] = (math.nan,) * 7 + (-1,)  # the trace's control columns of ``last``
     seq: int = 0
@@ -138,20 +141,22 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
     latest: dict[str, StateSample] = {}  # (in the order the cars' first states arrived: the neighbours' order)
     steps_done = 0
     stop_when_done = sim.stop_when_done
-    # Each car's trace: one tuple per step of the true state and one of the last result's columns (shared
-    # while the result is the same), turned into arrays at the end.
+    # Each car's trace: its true state (the PlantState itself) and the last result's columns (one tuple, shared
+    # while the result is the same) per step, the steps' times once, turned into arrays at the end.
     states: dict[str, list[tuple[float, ...]]] = {r.cfg.id: [] for r in runs}
+    times: list[float] = []
     ctls: dict[str, list[tuple[float, ...]]] = {r.cfg.id: [] for r in runs}
     # Agents with the same neighbour model see the same neighbour for a state at a time: computed once a step,
     # in that model's cache (neighbour by car id).
     nb_caches: dict[Any, dict[str, Neighbour]] = {}
-    # What the loop reads of each car, looked up once: (run, id, world car, agent, states in flight (arrival
-    # time, state), its trace lists, its agent's neighbour cache).
+    # What the loop reads of each car, looked up once: (run, id, world car, its metrics, agent, states in flight
+    # (arrival time, state), its trace lists, its agent's neighbour cache).
     cars_: list[
         tuple[
             CarRun,
             str,
             SimCar,
+            CarMetrics,
             ControlAgent,
             deque[tuple[int, StateSample]],
             list[tuple[float, ...]],
@@ -163,6 +168,7 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
             r,
             r.cfg.id,
             world.cars[r.cfg.id],
+            world.cars[r.cfg.id].metrics,
             r.agent,
             deque(),
             states[r.cfg.id],
@@ -181,9 +187,10 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
             for c in cars_:
                 smp = sense(c[1])
                 if smp is not None:
-                    c[4].append((t_ns + delay_ns, StateSample(*smp)))  # (Sample and StateSample: the same fields)
+                    # (Sample and StateSample: the same fields; tuple.__new__ skips the keyword constructor)
+                    c[5].append((t_ns + delay_ns, _tuple_new(StateSample, smp)))
         for n, c in enumerate(cars_):
-            q = c[4]
+            q = c[5]
             got = False
             while q and q[0][0] <= t_ns:
                 latest[c[1]] = q.popleft()[1]
@@ -191,20 +198,22 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
             fresh[n] = got
         for cache in caches:
             cache.clear()
-        for n, (r, cid, sim_car, a, _, st_list, ctl_list, nb_cache) in enumerate(cars_):
-            if not sim_car.metrics.collided and cid in latest:
-                new = fresh[n] and a.accept(latest[cid])
-                if new or a.due(t_ns):
-                    r.seq += 1
+        for n, (r, cid, sim_car, m, a, _, st_list, ctl_list, nb_cache) in enumerate(cars_):
+            if not m.collided and cid in latest:
+                if (fresh[n] and a.accept(latest[cid])) or a.due(t_ns):
+                    seq = r.seq = r.seq + 1
                     own = a.own
                     assert own is not None
+                    # (Command's fields in order: v, delta, stop, seq, source, solved, qp_time_us, metrics, tag;
+                    # tuple.__new__ skips the named tuple's keyword constructor)
                     if t_ns - own.t_acquired_ns > stale_ns:
                         a.record_stop(t_ns)
-                        receive(cid, t_ns, Command(0.0, 0.0, True, r.seq, "controller", False))
+                        cmd = (0.0, 0.0, True, seq, "controller", False, None, True, None)
+                        receive(cid, t_ns, _tuple_new(Command, cmd))
                     else:
                         nbs = []
                         for j, st in latest.items():
-                            if j != cid and t_ns - st.t_acquired_ns <= nb_stale_ns:
+                            if j != cid and t_ns - st[7] <= nb_stale_ns:  # (st.t_acquired_ns)
                                 nb = nb_cache.get(j)
                                 if nb is None:
                                     nb = nb_cache[j] = a.neighbour(st, t_ns)
@@ -213,26 +222,29 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
                         a.record(t_ns, res)
                         r.last = res
                         r.last_ctl = _ctl_row(res)
-                        if res.status != "solved":  # (ControlResult.stopped)
-                            receive(cid, t_ns, Command(0.0, 0.0, True, r.seq, "controller", False, res.solve_time_us))
+                        if res.status == "solved":  # (not ControlResult.stopped)
+                            v, d, solved = res.v_mps, res.delta_rad, True
                         else:
-                            receive(
-                                cid,
-                                t_ns,
-                                Command(res.v_mps, res.delta_rad, False, r.seq, "controller", True, res.solve_time_us),
-                            )
-            st_list.append((t_s, *sim_car.state))  # (t, x, y, theta, v, delta: PlantState's fields)
+                            v, d, solved = 0.0, 0.0, False
+                        cmd = (v, d, not solved, seq, "controller", solved, res.solve_time_us, True, None)
+                        receive(cid, t_ns, _tuple_new(Command, cmd))
+            st_list.append(sim_car.state)  # (x, y, theta, v, delta: PlantState's fields; the step's t in times)
             ctl_list.append(r.last_ctl)
+        times.append(t_s)
         world.advance(t_ns + dt_ns)
         steps_done = k + 1
         if stop_when_done and world.done():
             break
+    times.append(world.t_ns / NS)
+    t_arr = np.array(times)
     for r in runs:  # the final state (where a car crashed, or the run ended)
-        s_ = world.cars[r.cfg.id].state
-        states[r.cfg.id].append((world.t_ns / NS, s_.x_m, s_.y_m, s_.theta_rad, s_.v_mps, s_.delta_rad))
+        states[r.cfg.id].append(world.cars[r.cfg.id].state)
         ctls[r.cfg.id].append(_NO_CTL)
-        cols = list(zip(*states[r.cfg.id], strict=True)) + list(zip(*ctls[r.cfg.id], strict=True))
-        r.trace = {key: list(col) for key, col in zip(TRACE_FIELDS, cols, strict=True)}
+        # (the rows flattened into one array per car, then its columns: each the array its list would give)
+        st = _columns(states[r.cfg.id], len(PlantState._fields))
+        ctl = _columns(ctls[r.cfg.id], len(_NO_CTL))
+        cols = [t_arr.copy(), *st, *ctl[:-1], ctl[-1].astype(np.int64)]  # (status: integer codes)
+        r.trace = dict(zip(TRACE_FIELDS, cols, strict=True))
     cars = {}
     for r in runs:
         wc = world.cars[r.cfg.id]
@@ -254,11 +266,17 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
         "track_length_m": world.track.length_m,
         "parameters": msgspec.to_builtins(scenario),
     }
-    traces = {r.cfg.id: {k: np.asarray(v) for k, v in r.trace.items()} for r in runs}
+    traces = {r.cfg.id: r.trace for r in runs}
     return SimResult(summary, traces, world.track, world.obstacles, scenario)
 
 
 _NO_CTL = (math.nan,) * 7 + (-1,)  # the trace's control columns before the first result and at the end
+
+
+def _columns(rows: list[tuple[float, ...]], width: int) -> np.ndarray:
+    """The (width, len(rows)) array of equally long rows, each column contiguous."""
+    flat = np.fromiter(chain.from_iterable(rows), dtype=np.float64, count=width * len(rows))
+    return flat.reshape(-1, width).T.copy()
 
 
 def _ctl_row(res: ControlResult) -> tuple[float, ...]:

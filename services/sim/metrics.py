@@ -146,6 +146,11 @@ class CarMetrics:
         self._w = min(int(math.ceil(tr._clear_window_m / (tr.ds_m * k))) + 1, _PAD)  # type: ignore[attr-defined]
         self._halves = np.ascontiguousarray(np.stack((tr.half_left_m, tr.half_right_m)))
         self._length, self._body = tr.length_m, self.p.body_radius_m
+        # What observe passes to the compiled geometry after the point, and reads of the parameters, in one place.
+        self._geo = (self._bounds, self._stride, self._nb, self._w, self._halves, self._obs, self._body)
+        p = self.p
+        self._offset, self._goal = p.path_offset_m, p.goal_m
+        self._window, self._min_gain = p.trapped_window_s, p.trapped_progress_m
 
     @property
     def done(self) -> bool:
@@ -162,56 +167,57 @@ class CarMetrics:
         i = -1
         hint = self.hint
         if hint is not None:
-            i, s_m, lat, clear, d_obs, j = _observe_geometry(
-                self._segs, length, x_m, y_m, hint, self._bounds, self._stride, self._nb, self._w, self._halves,
-                self._obs, body,
-            )  # fmt: skip
+            i, s_m, lat, clear, d_obs, j = _observe_geometry(self._segs, length, x_m, y_m, hint, *self._geo)
         if i < 0:
             tr = self.track
             pr = tr.project(x_m, y_m) if hint is None else tr.project(x_m, y_m, hint, window=_PAD)
             i, s_m, lat = pr.index, pr.s_m, pr.lateral_m
-            clear, d_obs, j = _window_clearances(
-                i, lat, self._bounds, self._stride, self._nb, self._w, self._halves, self._obs, body, x_m, y_m
-            )
+            clear, d_obs, j = _window_clearances(i, lat, *self._geo, x_m, y_m)
         self.hint = i
-        if self.s_prev is not None:
-            self.progress_m += (s_m - self.s_prev + length / 2) % length - length / 2
+        s_prev = self.s_prev
+        if s_prev is not None:
+            self.progress_m += (s_m - s_prev + length / 2) % length - length / 2
         self.s_prev = s_m
         clear_b = clear - body
         # (a comparison, not min(): the same value, kept as min() keeps it, without the call)
         if clear_b < self.min_clear_bnd:
             self.min_clear_bnd = clear_b
+        collided = self.collided
         if j >= 0:
             if d_obs < self.min_clear_obs:
                 self.min_clear_obs = d_obs
-            if d_obs < 0 and not self.collided:
-                self.collided, self.collided_with = True, f"obstacle {j}"
+            if d_obs < 0 and not collided:
+                collided = self.collided = True
+                self.collided_with = f"obstacle {j}"
         two_body = 2 * body
         own = self.car_id
+        hypot = math.hypot
         for oid, ox, oy in others:
             if oid == own:
                 continue
-            dc = math.hypot(ox - x_m, oy - y_m) - two_body
+            dc = hypot(ox - x_m, oy - y_m) - two_body
             if dc < self.min_clear_car:
                 self.min_clear_car = dc
-            if dc < 0 and not self.collided:
-                self.collided, self.collided_with = True, f"car {oid}"
-        if clear_b < 0 and not self.collided:
+            if dc < 0 and not collided:
+                collided = self.collided = True
+                self.collided_with = f"car {oid}"
+        if clear_b < 0 and not collided:
             self.collided, self.collided_with = True, "boundary"
-        p = self.p
-        self.sum_abs_cte += abs(lat - p.path_offset_m)
+        self.sum_abs_cte += abs(lat - self._offset)
         self.sum_speed += v_mps
         self.n_samples += 1
         progress = self.progress_m
-        if not self.completed and progress >= p.goal_m:
-            self.completed, self.lap_time_s = True, t_s
+        completed = self.completed
+        if not completed and progress >= self._goal:
+            completed = self.completed = True
+            self.lap_time_s = t_s
         # Trapped: less than trapped_progress_m gained over the last trapped_window_s.
         hist = self._hist
         hist.append((t_s, progress))
-        t_old = t_s - p.trapped_window_s
-        while hist and hist[0][0] < t_old:
+        t_old = t_s - self._window
+        while hist[0][0] < t_old:  # (never empties: the entry just added is newer)
             old = hist.popleft()
-            if not self.completed and progress - old[1] < p.trapped_progress_m:
+            if not completed and progress - old[1] < self._min_gain:
                 self.trapped = True
 
     def command(self, v_cmd_mps: float, solved: bool, qp_time_us: float | None = None) -> None:

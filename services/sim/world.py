@@ -39,6 +39,8 @@ from services.controller.kernels import plant_args, plant_step
 from services.sim.metrics import CarMetrics, MetricParams
 
 NS = 1_000_000_000
+_tuple_new = tuple.__new__
+_OK = Verdict.OK
 
 
 class Command(NamedTuple):
@@ -162,6 +164,7 @@ class World:
             x, y, th = tr.station(c.start_s_frac * tr.length_m, c.start_offset_m)
             m = CarMetrics(c.id, tr, self.obstacles, MetricParams(path_offset_m=c.path_offset_m, **mp))
             self.cars[c.id] = SimCar(c.id, PlantState(x, y, th), m, rng=np.random.default_rng(ss))
+        self._car_list = list(self.cars.values())
         self.observe()
 
     # ----------------------------------------------------------------------------------------- car side
@@ -170,10 +173,11 @@ class World:
         (``latency_ns`` overrides it, e.g. 0 for what the BLE bridge already applied). Returns False for a
         command the car ignores (see module docstring; counted in ``replayed``, ``foreign``, ``seq_jumps``)."""
         side = self.cars[car_id].side
-        if side.gate is None:
-            side.gate = SourceGate(self.watchdog_ns, self.scenario.trust.max_seq_jump)
-        verdict = side.gate.admit(cmd.source, cmd.seq, t_recv_ns)
-        if verdict is not Verdict.OK:
+        gate = side.gate
+        if gate is None:
+            gate = side.gate = SourceGate(self.watchdog_ns, self.scenario.trust.max_seq_jump)
+        verdict = gate.admit(cmd[4], cmd[3], t_recv_ns)  # (source, seq)
+        if verdict is not _OK:
             if verdict is Verdict.REPLAYED:
                 side.replayed += 1
             elif verdict is Verdict.FOREIGN:
@@ -190,18 +194,28 @@ class World:
         """Move every car from the current time to ``t_to_ns``, each command taking effect at its own time
         (``on_apply(car, command, t_applied_ns)`` is called as it does), then update the metrics."""
         t0 = self.t_ns
-        t_to = max(t_to_ns, t0)
-        integrate, apply = self._integrate, self._apply
-        for car in self.cars.values():
+        t_to = t_to_ns if t_to_ns > t0 else t0  # (integers: max, min as comparisons, without the calls)
+        integrate = self._integrate
+        for car in self._car_list:
             t = t0
             pending = car.side.pending
             while pending and pending[0][0] <= t_to:
                 t_eff, cmd = pending.popleft()
-                t_apply = min(max(t_eff, t), t_to)
+                t_apply = t_eff if t_eff > t else t  # (<= t_to: it was popped for that)
                 if t_apply > t:  # (_integrate does nothing over an empty piece)
                     integrate(car, t, t_apply)
                 t = t_apply
-                apply(car, cmd)
+                # The car takes the command (by position: Command's v, delta, stop, .., solved, qp_time_us, metrics).
+                side = car.side
+                if cmd[2]:  # stop
+                    side.v_cmd = side.delta_cmd = 0.0
+                    side.stop_commands += 1
+                else:
+                    side.v_cmd, side.delta_cmd = cmd[0], cmd[1]
+                side.watchdog_active = False
+                side.commands_applied += 1
+                if cmd[7]:  # metrics
+                    car.metrics.command(side.v_cmd, cmd[5], cmd[6])
                 if on_apply is not None:
                     on_apply(car, cmd, t_apply)
             if t_to > t:
@@ -209,43 +223,40 @@ class World:
         self.t_ns = t_to
         self.observe()
 
-    def _apply(self, car: SimCar, cmd: Command) -> None:
-        side = car.side
-        side.v_cmd, side.delta_cmd = (0.0, 0.0) if cmd.stop else (cmd.v_mps, cmd.delta_rad)
-        side.watchdog_active = False
-        side.commands_applied += 1
-        side.stop_commands += int(cmd.stop)
-        if cmd.metrics:
-            car.metrics.command(side.v_cmd, cmd.solved, cmd.qp_time_us)
-
     def _integrate(self, car: SimCar, t0: int, t1: int) -> None:
         """The car's plant from t0 to t1 under the command in force; the watchdog brakes a car whose last
         valid command is older than the timeout (checked at the end of the piece)."""
         if t1 <= t0:
             return
         side = car.side
-        if side.last_valid_ns is not None and t1 - side.last_valid_ns > self.watchdog_ns and not side.watchdog_active:
-            side.watchdog_active = True
-            side.watchdog_trips += 1
+        if not side.watchdog_active:
+            last = side.last_valid_ns
+            if last is not None and t1 - last > self.watchdog_ns:
+                side.watchdog_active = True
+                side.watchdog_trips += 1
         if side.watchdog_active:
             side.v_cmd, side.delta_cmd = 0.0, 0.0
+        s = car.state
         if car.metrics.collided:
-            s = car.state
-            car.state = PlantState(s.x_m, s.y_m, s.theta_rad, 0.0, s.delta_rad)
+            car.state = PlantState(s[0], s[1], s[2], 0.0, s[4])
             return
-        car.state = PlantState(*plant_step(*car.state, side.v_cmd, side.delta_cmd, (t1 - t0) / NS, *self._plant))
+        # (tuple.__new__: the kernel's tuple as a PlantState without the named tuple's keyword constructor)
+        car.state = _tuple_new(
+            PlantState,
+            plant_step(s[0], s[1], s[2], s[3], s[4], side.v_cmd, side.delta_cmd, (t1 - t0) / NS, *self._plant),
+        )
 
     # ------------------------------------------------------------------------------------------ metrics
     def observe(self) -> None:
         """Update every car's metrics with the true states at the current time (collisions, progress)."""
         t_s = self.t_ns / NS
-        cars = list(self.cars.values())
-        positions = [(c.id, c.state.x_m, c.state.y_m) for c in cars]
+        cars = self._car_list
+        positions = [(c.id, c.state[0], c.state[1]) for c in cars]
         for car in cars:
             m = car.metrics
             if not m.collided:
                 s = car.state
-                m.observe(t_s, s.x_m, s.y_m, s.v_mps, positions)  # (it skips its own entry)
+                m.observe(t_s, s[0], s[1], s[3], positions)  # (it skips its own entry)
 
     def done(self) -> bool:
         return all(c.metrics.done for c in self.cars.values())
@@ -267,13 +278,15 @@ class World:
 
     def sense(self, car_id: str) -> Sample | None:
         """A camera sample now: pose noise, heading noise, heading from consecutive positions, drops (None)."""
-        sim = self.scenario.sim
         car = self.cars[car_id]
         s = car.state
-        x, y, th = s.x_m, s.y_m, s.theta_rad
+        x, y, th = s[0], s[1], s[2]
         if self._noiseless:
-            car.seq += 1
-            return Sample(car_id, car.seq, x, y, th, s.v_mps, s.v_mps * math.tan(s.delta_rad) / self._L, self.t_ns)
+            seq = car.seq = car.seq + 1
+            v = s[3]
+            # (Sample's fields in order; tuple.__new__ skips the named tuple's keyword constructor)
+            return _tuple_new(Sample, (car_id, seq, x, y, th, v, v * math.tan(s[4]) / self._L, self.t_ns))
+        sim = self.scenario.sim
         rng = car.rng
         if sim.pose_noise_m > 0:
             x += float(rng.normal(0.0, sim.pose_noise_m))
