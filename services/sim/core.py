@@ -14,7 +14,6 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from itertools import chain
-from operator import attrgetter
 from typing import Any
 
 import msgspec
@@ -60,8 +59,8 @@ class CarRun:
     agent: ControlAgent
     trace: dict[str, np.ndarray] = field(default_factory=dict)  # (filled at the end of the run)
     last: ControlResult | None = None
+    last_ctl: tuple[float, ...] = (math.nan,) * 7 + (-1,)  # the trace's control columns of ``last``
     seq: int = 0
-    ctl: ControlColumns = field(default_factory=lambda: ControlColumns())  # the trace's control columns
 
 
 @dataclass(frozen=True)
@@ -146,7 +145,7 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
     # while the result is the same) per step, the steps' times once, turned into arrays at the end.
     states: dict[str, list[tuple[float, ...]]] = {r.cfg.id: [] for r in runs}
     times: list[float] = []
-    ctls: dict[str, list[int]] = {r.cfg.id: [] for r in runs}
+    ctls: dict[str, list[tuple[float, ...]]] = {r.cfg.id: [] for r in runs}
     # Agents with the same neighbour model see the same neighbour for a state at a time: computed once a step,
     # in that model's cache (neighbour by car id).
     nb_caches: dict[Any, dict[str, Neighbour]] = {}
@@ -161,7 +160,7 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
             ControlAgent,
             deque[tuple[int, StateSample]],
             list[tuple[float, ...]],
-            list[int],
+            list[tuple[float, ...]],
             dict[str, Neighbour],
         ]
     ] = [
@@ -184,14 +183,14 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
     for k in range(n_steps):
         t_ns = world.t_ns
         t_s = t_ns / NS
-        if world.sample_due():
-            for c in cars_:
+        sampling = world.sample_due()
+        for n, c in enumerate(cars_):  # (a car's sample depends on that car alone: one loop)
+            q = c[5]
+            if sampling:
                 smp = sense(c[1])
                 if smp is not None:
                     # (Sample and StateSample: the same fields; tuple.__new__ skips the keyword constructor)
-                    c[5].append((t_ns + delay_ns, _tuple_new(StateSample, smp)))
-        for n, c in enumerate(cars_):
-            q = c[5]
+                    q.append((t_ns + delay_ns, _tuple_new(StateSample, smp)))
             got = False
             while q and q[0][0] <= t_ns:
                 latest[c[1]] = q.popleft()[1]
@@ -222,7 +221,7 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
                         res = a.solve(t_ns, [], nbs)
                         a.record(t_ns, res)
                         r.last = res
-                        r.ctl.add(res)
+                        r.last_ctl = _ctl_row(res)
                         if res.status == "solved":  # (not ControlResult.stopped)
                             v, d, solved = res.v_mps, res.delta_rad, True
                         else:
@@ -230,7 +229,7 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
                         cmd = (v, d, not solved, seq, "controller", solved, res.solve_time_us, True, None)
                         receive(cid, t_ns, _tuple_new(Command, cmd))
             st_list.append(sim_car.state)  # (x, y, theta, v, delta: PlantState's fields; the step's t in times)
-            ctl_list.append(r.ctl.last)  # (the result in force: its index)
+            ctl_list.append(r.last_ctl)
         times.append(t_s)
         world.advance(t_ns + dt_ns)
         steps_done = k + 1
@@ -240,10 +239,10 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
     t_arr = np.array(times)
     for r in runs:  # the final state (where a car crashed, or the run ended)
         states[r.cfg.id].append(world.cars[r.cfg.id].state)
-        ctls[r.cfg.id].append(-1)
+        ctls[r.cfg.id].append(_NO_CTL)
         # (the rows flattened into one array per car, then its columns: each the array its list would give)
         st = _columns(states[r.cfg.id], len(PlantState._fields))
-        ctl = r.ctl.rows()[np.array(ctls[r.cfg.id], dtype=np.intp)].T.copy()
+        ctl = _columns(ctls[r.cfg.id], len(_NO_CTL))
         cols = [t_arr.copy(), *st, *ctl[:-1], ctl[-1].astype(np.int64)]  # (status: integer codes)
         r.trace = dict(zip(TRACE_FIELDS, cols, strict=True))
     cars = {}
@@ -280,53 +279,18 @@ def _columns(rows: list[tuple[float, ...]], width: int) -> np.ndarray:
     return flat.reshape(-1, width).T.copy()
 
 
-_CTL_FIELDS = attrgetter("v_mps", "omega_radps", "delta_rad", "v_nom_mps", "omega_nom_radps")
-
-
-def control_rows(results: list[ControlResult]) -> np.ndarray:
-    """The trace's control columns of each result, (len(results), 8): v_cmd, omega, delta, v_nom, omega_nom,
-    h_min, slack, status code (as a float). h_min is ControlResult.h_min (the smallest barrier value; inf with
-    no rows, NaN when one is) of all the results' ``h`` at once: one concatenation and one reduceat."""
-    k = len(results)
-    out = np.empty((k, 8), dtype=np.float64)
-    if k == 0:
-        return out
-    out[:, :5] = np.fromiter(chain.from_iterable(map(_CTL_FIELDS, results)), np.float64, 5 * k).reshape(k, 5)
-    hs = [r.h for r in results]
-    lens = np.fromiter(map(len, hs), np.intp, k)
-    h_min = np.full(k, math.inf)
-    full = lens > 0
-    if full.any():
-        starts = np.concatenate(([0], np.cumsum(lens[:-1])))
-        h_min[full] = np.minimum.reduceat(np.concatenate(hs).astype(np.float64, copy=False), starts[full])
-    out[:, 5] = h_min
-    out[:, 6] = np.fromiter((r.slack for r in results), np.float64, k)
-    out[:, 7] = np.fromiter((STATUS_CODES.get(r.status, 9) for r in results), np.float64, k)
-    return out
-
-
-class ControlColumns:
-    """One car's control results for its trace in bounded memory: the results since the last chunk, turned
-    into rows (:func:`control_rows`) a chunk at a time, and ``last``, the index of the newest (-1: none)."""
-
-    CHUNK = 1024
-
-    def __init__(self) -> None:
-        self.last = -1
-        self._pending: list[ControlResult] = []
-        self._chunks: list[np.ndarray] = []
-
-    def add(self, res: ControlResult) -> None:
-        self.last += 1
-        pending = self._pending
-        pending.append(res)
-        if len(pending) >= self.CHUNK:
-            self._chunks.append(control_rows(pending))
-            pending.clear()
-
-    def rows(self) -> np.ndarray:
-        """(last + 2, 8): every result's row in order, then the row of no result (NaN, status -1) at index -1."""
-        return np.concatenate([*self._chunks, control_rows(self._pending), np.array([_NO_CTL], dtype=np.float64)])
+def _ctl_row(res: ControlResult) -> tuple[float, ...]:
+    """The trace's control columns of a result: v_cmd, omega, delta, v_nom, omega_nom, h_min, slack, status."""
+    return (
+        res.v_mps,
+        res.omega_radps,
+        res.delta_rad,
+        res.v_nom_mps,
+        res.omega_nom_radps,
+        res.h_min,
+        res.slack,
+        STATUS_CODES.get(res.status, 9),
+    )
 
 
 def evaluate(
