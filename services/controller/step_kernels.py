@@ -497,16 +497,23 @@ def _held_clear(prm: np.ndarray, static: bool, n_nb: int, left: np.ndarray, righ
     h >= min(h now, 0) - tol, radii grown by the sag change. Beyond the first hold time a row with a tail checks
     against the rest of the leader's braking path from now, from its vertex at or before tau_k on (the leader
     does at least brake meanwhile). A car row whose paths' bounding boxes are farther apart than its radius
-    holds (h > 0) without the search."""
+    holds (h > 0) without the search. The states along the hold are integrated first and checked from the last
+    one back: a command that fails almost always fails at the end of the hold, after one braking path instead
+    of all of them (the answer is the same in any order)."""
     n_cars = int(ctx[C_N_CARS])
     x, y, th, v, d = ctx[C_X], ctx[C_Y], ctx[C_TH], ctx[C_V], ctx[C_DELTA]
     sag0 = ctx[C_SAG]
     r_b = ctx[C_R_B]
     W, pc, scratch = paths[PA_W1], paths[PA_PC1], paths[PA_PCV]
+    held = np.empty((n_t, 5))  # (x, y, theta, v, delta) at each hold time
     t = 0.0
     for k in range(n_t):
         x, y, th, v, d = K.plant_step(x, y, th, v, d, v_cmd, d_cmd, taus[k] - t, prm[0], prm[1], prm[2], prm[3],
                                       prm[4], prm[5], prm[6], prm[7], prm[8])  # fmt: skip
+        t = taus[k]
+        held[k, 0], held[k, 1], held[k, 2], held[k, 3], held[k, 4] = x, y, th, v, d
+    for k in range(n_t - 1, -1, -1):
+        x, y, th, v, d = held[k, 0], held[k, 1], held[k, 2], held[k, 3], held[k, 4]
         t = taus[k]
         sag = K.braking_path(v, d, prm[P_L_M], prm[P_B_MAX], prm[P_TAU_V], prm[P_TAU_D], prm[P_L_DYN], False, K.GRID,
                              pc, scratch, scratch)[0]  # fmt: skip
