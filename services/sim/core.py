@@ -208,8 +208,8 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
                     # tuple.__new__ skips the named tuple's keyword constructor)
                     if t_ns - own.t_acquired_ns > stale_ns:
                         a.record_stop(t_ns)
-                        cmd = (0.0, 0.0, True, seq, "controller", False, None, True, None)
-                        receive(cid, t_ns, _tuple_new(Command, cmd))
+                        stop = (0.0, 0.0, True, seq, "controller", False, None, True, None)
+                        receive(cid, t_ns, _tuple_new(Command, stop))
                     else:
                         nbs = []
                         for j, st in latest.items():
@@ -241,21 +241,21 @@ def simulate(scenario: Scenario, duration_s: float | None = None, seed: int | No
         states[r.cfg.id].append(world.cars[r.cfg.id].state)
         ctls[r.cfg.id].append(_NO_CTL)
         # (the rows flattened into one array per car, then its columns: each the array its list would give)
-        st = _columns(states[r.cfg.id], len(PlantState._fields))
+        state_cols = _columns(states[r.cfg.id], len(PlantState._fields))
         ctl = _columns(ctls[r.cfg.id], len(_NO_CTL))
-        cols = [t_arr.copy(), *st, *ctl[:-1], ctl[-1].astype(np.int64)]  # (status: integer codes)
+        cols = [t_arr.copy(), *state_cols, *ctl[:-1], ctl[-1].astype(np.int64)]  # (status: integer codes)
         r.trace = dict(zip(TRACE_FIELDS, cols, strict=True))
     cars = {}
     for r in runs:
         wc = world.cars[r.cfg.id]
-        d = wc.metrics.summary()
-        d.update(
+        car_summary = wc.metrics.summary()
+        car_summary.update(
             watchdog_trips=wc.side.watchdog_trips,
             commands_applied=wc.side.commands_applied,
             stop_commands=wc.side.stop_commands,
             backed_off_steps=r.controller.mem.backed_off,
         )
-        cars[r.cfg.id] = d
+        cars[r.cfg.id] = car_summary
     summary = {
         "schema_version": 1,  # docs/summary.md
         "scenario": scenario.name,
