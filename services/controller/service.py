@@ -174,6 +174,7 @@ class ControllerNode:
         self.errors: deque[str] = deque(maxlen=32)  # scenario problems, newest last
         self._rejected_raw: bytes | None = None  # the last scenario refused (not parsed and logged again)
         self._cmd_publisher = ""
+        self._cmd_key = keys.car_cmd(cfg.car_id)  # (validated once, not per command)
         self._subs: list[Subscription] = []
         # neighbours="world": the own key's subscription while the own state comes on it, and whether (and
         # when, monotonic ns) the WorldStates last carried it
@@ -193,7 +194,7 @@ class ControllerNode:
         from services.controller import kernels
 
         kernels.warm_up()  # before the liveliness token: the sim waits for it, so the first step is not late
-        self._cmd_publisher = self.bus.publisher_id(keys.car_cmd(self.cfg.car_id))
+        self._cmd_publisher = self.bus.publisher_id(self._cmd_key)
         self._subs.append(self.bus.subscribe(keys.world_scenario(), self._on_scenario))
         if self.cfg.neighbours == "world":
             self._own_sub = self.bus.subscribe(keys.car_state(self.cfg.car_id), self._on_state)
@@ -500,6 +501,7 @@ class ControllerNode:
         if not solved:
             self.infeasible += 1
         self._seq += 1
+        h_min = res.h_min
         t_pub = self.clock.now_ns()
         cmd = CarCommand(
             car_id=cfg.car_id,
@@ -518,7 +520,7 @@ class ControllerNode:
             t_published_ns=t_pub,
             v_nom_mps=res.v_nom_mps,
             omega_nom_radps=res.omega_nom_radps,
-            h_min=res.h_min if math.isfinite(res.h_min) else None,
+            h_min=h_min if math.isfinite(h_min) else None,
             slack=res.slack,
             active_xy=self.ctrl.active_circles(res) if res.active.any() else (),
             barriers=_barriers(res),
@@ -526,7 +528,7 @@ class ControllerNode:
             publisher_id=self._cmd_publisher,
             resolve=resolve,
         )
-        self.bus.publish(keys.car_cmd(cfg.car_id), encode(cmd))
+        self.bus.publish(self._cmd_key, encode(cmd))
         self.resolves += resolve
         agent.record(t_pub, res)
         self.last_result = res
@@ -554,7 +556,7 @@ class ControllerNode:
             t_published_ns=now,
             publisher_id=self._cmd_publisher,
         )
-        self.bus.publish(keys.car_cmd(self.cfg.car_id), encode(cmd))
+        self.bus.publish(self._cmd_key, encode(cmd))
         if self.agent is not None:
             self.agent.record_stop(now)
         self._last_stop_ns = now
