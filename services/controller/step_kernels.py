@@ -487,6 +487,113 @@ def hold_times(dt: float, hold: float, taus: np.ndarray) -> int:
     return n + 1
 
 
+# Fine-grid intervals that end at a midpoint between two vertices of a braking path (where its sag is measured):
+# the longest, as a fraction of the path's horizon (_far_at_hold's bound on the sag).
+_MID_STEP = float(np.max(K.GRID[1 : K.N_FINE - 1 : K.FINE] - K.GRID[0 : K.N_FINE - 2 : K.FINE]))
+
+
+@njit(cache=True)
+def path_bounds(prm: np.ndarray, v: float, d: float) -> tuple[float, float]:
+    """(R, sag bound) of the braking path from speed v and steering d (|d| < pi/2), see _far_at_hold: every
+    point of the path lies within R = D(v) + l_m of the car's centre, and its sag is at most
+    1.25 v T g (1 + l_m tan|d| / L) (both with a relative 1e-9 and 1e-9 m for round-off)."""
+    l_m = prm[P_L_M]
+    v = max(v, 0.0)
+    reach = stop_distance(v, prm[P_B_MAX], prm[P_TAU_V]) * (1.0 + 1e-9) + l_m + 1e-9
+    T = K.horizon_s(v, prm[P_B_MAX], prm[P_TAU_V], prm[P_TAU_D])
+    sag_max = 1.25 * v * T * _MID_STEP * (1.0 + l_m * math.tan(abs(d)) / prm[P_L_DYN]) * (1.0 + 1e-9) + 1e-9
+    return reach, sag_max
+
+
+@njit(cache=True)
+def _far_at_hold(prm: np.ndarray, static: bool, n_nb: int, left: np.ndarray, right: np.ndarray, obs: np.ndarray,
+                 obs_r: np.ndarray, paths: np.ndarray, ctx: np.ndarray, x: float, y: float, v: float, d: float,
+                 k: int, t: float) -> bool:  # fmt: skip
+    """Whether every circle and car row the check at this hold state looks at is certainly clear of the braking
+    path from (x, y) at speed v and steering d, without computing the path (then _clear_at_hold holds; tests
+    check it on random states). The path's vertices are its barrier point: the centre, which moves along
+    chords no longer than the arcs, at most S = D(v) from (x, y) (the stopping distance, the path's length), plus
+    l_m: the whole polyline lies in the disc of radius R = S + l_m round (x, y). Its sag, 1.25 x the largest
+    distance of a midpoint from its piece's chord, is at most 1.25 v T g (1 + l_m kappa): the barrier point moves
+    over the fine interval before a midpoint (at most g T long, speed at most v) by ds + l_m |dtheta| with
+    |dtheta| <= ds kappa, kappa = tan|d| / L the largest curvature of the backup (the steering only relaxes). So a
+    circle (centre o, radius r) with |o - (x, y)| > R + r + sag bound has h > 0 on the path whatever the sag
+    change, and a car row whose other path's bounding box is farther than its radius plus the sag bound from the
+    disc's box holds too."""
+    if abs(d) >= 1.5:
+        return False  # (tan|d| bounds the curvature only below pi/2; no car steers that far)
+    reach, sag_max = path_bounds(prm, v, d)
+    if static:
+        for i in range(obs.shape[0]):
+            lim = reach + obs_r[i] + sag_max
+            if (obs[i, 0] - x) ** 2 + (obs[i, 1] - y) ** 2 <= lim * lim:
+                return False
+        lim = reach + ctx[C_R_B] + sag_max
+        lim2 = lim * lim
+        for j in range(left.shape[0]):
+            if (left[j, 0] - x) ** 2 + (left[j, 1] - y) ** 2 <= lim2:
+                return False
+            if (right[j, 0] - x) ** 2 + (right[j, 1] - y) ** 2 <= lim2:
+                return False
+    for i in range(int(ctx[C_N_CARS])):
+        cc = C_CARS + C_PER_CAR * i
+        if ctx[cc + 2] != 0.0:
+            continue  # (a leader's promise: not checked here)
+        Q = _hold_other_path(paths, ctx, n_nb, i, k, t)
+        q = K._box(Q)
+        dx = max(q[0] - (x + reach), 0.0, (x - reach) - q[1])
+        dy = max(q[2] - (y + reach), 0.0, (y - reach) - q[3])
+        r = ctx[cc + 1] + sag_max
+        if not K._beyond(dx * dx + dy * dy, r * r):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _hold_other_path(paths: np.ndarray, ctx: np.ndarray, n_nb: int, i: int, k: int, t: float) -> np.ndarray:
+    """The other car's path car row i checks against at hold time t (index k): its predicted path, or beyond
+    the first hold time for a row with a tail the rest of the leader's braking path from now, from its vertex
+    at or before t on (the leader does at least brake meanwhile)."""
+    cc = C_CARS + C_PER_CAR * i
+    if k > 0 and ctx[cc + 3] != 0.0:
+        T_j = ctx[cc + 4]
+        j0 = 0
+        while j0 + 2 < K.N_SAMPLES and K.GRID[(j0 + 1) * K.FINE] * T_j <= t:
+            j0 += 1
+        return paths[N_PATHS + n_nb + i, j0:]
+    return paths[N_PATHS + i]
+
+
+@njit(cache=True)
+def _clear_at_hold(prm: np.ndarray, static: bool, n_nb: int, left: np.ndarray, right: np.ndarray, obs: np.ndarray,
+                   obs_r: np.ndarray, paths: np.ndarray, h_now: np.ndarray, ctx: np.ndarray, x: float, y: float,
+                   th: float, v: float, d: float, k: int, t: float) -> bool:  # fmt: skip
+    """The check at one hold state (x, y, th, v, d) at hold time t (index k): the braking path from it must keep
+    every circle (static, by K.static_clear_pruned) and every car row but a leader's promise at
+    h >= min(h now, 0) - tol, radii grown by the sag change (see _held_clear)."""
+    W, pc, scratch = paths[PA_W1], paths[PA_PC1], paths[PA_PCV]
+    sag = K.braking_path(v, d, prm[P_L_M], prm[P_B_MAX], prm[P_TAU_V], prm[P_TAU_D], prm[P_L_DYN], False, K.GRID,
+                         pc, scratch, scratch)[0]  # fmt: skip
+    c, s = math.cos(th), math.sin(th)
+    for j in range(pc.shape[0]):
+        W[j, 0] = c * pc[j, 0] - s * pc[j, 1] + x
+        W[j, 1] = s * pc[j, 0] + c * pc[j, 1] + y
+    dr = sag - ctx[C_SAG]
+    if static and not K.static_clear_pruned(W, obs, obs_r, left, right, ctx[C_R_B], dr, h_now, VERIFY_TOL):
+        return False
+    for i in range(int(ctx[C_N_CARS])):
+        cc = C_CARS + C_PER_CAR * i
+        if ctx[cc + 2] != 0.0:
+            continue  # the leader's promise is a rate bound; the follower holds the distance
+        r = ctx[cc + 1] + dr
+        Q = _hold_other_path(paths, ctx, n_nb, i, k, t)
+        if K._beyond(K.boxes_d2(W, Q), r * r):
+            continue  # h > 0: the row holds
+        if K.polyline_gap(W, Q)[0] - r * r < min(ctx[cc], 0.0) - VERIFY_TOL:
+            return False
+    return True
+
+
 @njit(cache=True)
 def _held_clear(prm: np.ndarray, static: bool, n_nb: int, left: np.ndarray, right: np.ndarray, obs: np.ndarray,
                 obs_r: np.ndarray, paths: np.ndarray, h_now: np.ndarray, ctx: np.ndarray, taus: np.ndarray,
@@ -499,12 +606,9 @@ def _held_clear(prm: np.ndarray, static: bool, n_nb: int, left: np.ndarray, righ
     does at least brake meanwhile). A car row whose paths' bounding boxes are farther apart than its radius
     holds (h > 0) without the search. The states along the hold are integrated first and checked from the last
     one back: a command that fails almost always fails at the end of the hold, after one braking path instead
-    of all of them (the answer is the same in any order)."""
-    n_cars = int(ctx[C_N_CARS])
+    of all of them (the answer is the same in any order). A hold state whose every circle and car row is
+    certainly clear (_far_at_hold: all of them beyond the path's reach) passes without its braking path."""
     x, y, th, v, d = ctx[C_X], ctx[C_Y], ctx[C_TH], ctx[C_V], ctx[C_DELTA]
-    sag0 = ctx[C_SAG]
-    r_b = ctx[C_R_B]
-    W, pc, scratch = paths[PA_W1], paths[PA_PC1], paths[PA_PCV]
     held = np.empty((n_t, 5))  # (x, y, theta, v, delta) at each hold time
     t = 0.0
     for k in range(n_t):
@@ -514,33 +618,11 @@ def _held_clear(prm: np.ndarray, static: bool, n_nb: int, left: np.ndarray, righ
         held[k, 0], held[k, 1], held[k, 2], held[k, 3], held[k, 4] = x, y, th, v, d
     for k in range(n_t - 1, -1, -1):
         x, y, th, v, d = held[k, 0], held[k, 1], held[k, 2], held[k, 3], held[k, 4]
-        t = taus[k]
-        sag = K.braking_path(v, d, prm[P_L_M], prm[P_B_MAX], prm[P_TAU_V], prm[P_TAU_D], prm[P_L_DYN], False, K.GRID,
-                             pc, scratch, scratch)[0]  # fmt: skip
-        c, s = math.cos(th), math.sin(th)
-        for j in range(pc.shape[0]):
-            W[j, 0] = c * pc[j, 0] - s * pc[j, 1] + x
-            W[j, 1] = s * pc[j, 0] + c * pc[j, 1] + y
-        dr = sag - sag0
-        if static and not K.static_clear_pruned(W, obs, obs_r, left, right, r_b, dr, h_now, VERIFY_TOL):
+        if _far_at_hold(prm, static, n_nb, left, right, obs, obs_r, paths, ctx, x, y, v, d, k, taus[k]):
+            continue
+        if not _clear_at_hold(prm, static, n_nb, left, right, obs, obs_r, paths, h_now, ctx, x, y, th, v, d, k,
+                              taus[k]):  # fmt: skip
             return False
-        for i in range(n_cars):
-            cc = C_CARS + C_PER_CAR * i
-            if ctx[cc + 2] != 0.0:
-                continue  # the leader's promise is a rate bound; the follower holds the distance
-            r = ctx[cc + 1] + dr
-            if k > 0 and ctx[cc + 3] != 0.0:
-                T_j = ctx[cc + 4]
-                j0 = 0
-                while j0 + 2 < K.N_SAMPLES and K.GRID[(j0 + 1) * K.FINE] * T_j <= t:
-                    j0 += 1
-                Q = paths[N_PATHS + n_nb + i, j0:]
-            else:
-                Q = paths[N_PATHS + i]
-            if K._beyond(K.boxes_d2(W, Q), r * r):
-                continue  # h > 0: the row holds
-            if K.polyline_gap(W, Q)[0] - r * r < min(ctx[cc], 0.0) - VERIFY_TOL:
-                return False
     return True
 
 
