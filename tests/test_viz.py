@@ -467,8 +467,9 @@ def test_scenario_and_parameters_are_recording_properties(tmp_path: Path) -> Non
 @pytest.mark.timeout(60)
 def test_file_recordings_are_batched_into_few_large_chunks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A 30 s real-time run of 2 cars logged at 20 Hz, time-compressed 10x (3 s of wall time, 200 Hz, both
-    flush ticks divided by 10): with the file batcher the file is >= 5x smaller than with Rerun's default
-    200 ms tick, and holds the same rows."""
+    flush ticks divided by 10): with the file batcher the file is >= 3x smaller than with Rerun's default
+    200 ms tick, and holds the same rows. (7.8-8.2x alone; the default batcher's ticks are wall time, so on a
+    loaded machine it writes fewer, larger chunks: 4.9x once in a full suite run.)"""
     import time
 
     import common.viz as viz_mod
@@ -493,7 +494,7 @@ def test_file_recordings_are_batched_into_few_large_chunks(tmp_path: Path, monke
     old.close()
     size_ours, size_old = (tmp_path / "ours.rrd").stat().st_size, (tmp_path / "old.rrd").stat().st_size
     print(f"\nrrd size: default batcher {size_old} B, file batcher {size_ours} B ({size_old / size_ours:.1f}x)")
-    assert size_old >= 5 * size_ours, (size_old, size_ours)
+    assert size_old >= 3 * size_ours, (size_old, size_ours)
     r_ours, r_old = read_back(tmp_path / "ours.rrd")[1], read_back(tmp_path / "old.rrd")[1]
     assert {k: len(v) for k, v in r_ours.items() if not k[1]} == {k: len(v) for k, v in r_old.items() if not k[1]}
 
