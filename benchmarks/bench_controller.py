@@ -28,6 +28,7 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -54,6 +55,29 @@ def _solve_repeated(A, lo, up, p_diag, q, tol, z, n):  # type: ignore[no-untyped
     return iters
 
 
+def _controller(sc: Any, track: Any, obstacles: Any, car: Any) -> SafetyController:
+    """A fresh controller of ``car`` as the controller service builds it from the scenario."""
+    return SafetyController(
+        track,
+        car,
+        sc.vehicle,
+        sc.controller,
+        obstacles,
+        max_neighbours=len(sc.cars) - 1,
+        dynamics=car_dynamics(sc.vehicle, sc.sim),
+    )
+
+
+def _neighbours(others: list[dict], k: int) -> list[Neighbour]:
+    """The other cars at trace step k (those whose trace reaches it), with their true steering angles."""
+    return [
+        Neighbour(o["x"][k], o["y"][k], o["v"][k] * math.cos(o["theta"][k]), o["v"][k] * math.sin(o["theta"][k]),
+                  o["delta_actual"][k], o["theta"][k])
+        for o in others
+        if k < len(o["t"]) - 1
+    ]  # fmt: skip
+
+
 def replay(name: str) -> dict:
     """Time every car's controller step over the states of a closed-loop run."""
     sc = load_scenario(name)
@@ -66,30 +90,11 @@ def replay(name: str) -> dict:
     solved_times: list[float] = []
     qps: list[tuple] = []
     for i, car in enumerate(sc.cars):
-        ctrl = SafetyController(
-            track,
-            car,
-            sc.vehicle,
-            sc.controller,
-            obstacles,
-            max_neighbours=n - 1,
-            dynamics=car_dynamics(sc.vehicle, sc.sim),
-        )
+        ctrl = _controller(sc, track, obstacles, car)
         tr = res.traces[car.id]
         others = [res.traces[c.id] for j, c in enumerate(sc.cars) if j != i]
         for k in range(len(tr["t"]) - 1):
-            nbs = [
-                Neighbour(
-                    o["x"][k],
-                    o["y"][k],
-                    o["v"][k] * math.cos(o["theta"][k]),
-                    o["v"][k] * math.sin(o["theta"][k]),
-                    o["delta_actual"][k],
-                    o["theta"][k],
-                )
-                for o in others
-                if k < len(o["t"]) - 1
-            ]
+            nbs = _neighbours(others, k)
             obs = Observation(tr["x"][k], tr["y"][k], tr["theta"][k], tr["v"][k])
             ctrl.mem.delta = tr["delta_actual"][k]
             c0 = time.thread_time_ns()
@@ -130,26 +135,13 @@ def after_idle(name: str = "four_cars", n: int = 300, idle_s: float = 0.01) -> d
     track = build_track(sc.track)
     obstacles = place_obstacles(track, sc.obstacles)
     car = sc.cars[0]
-    ctrl = SafetyController(
-        track,
-        car,
-        sc.vehicle,
-        sc.controller,
-        obstacles,
-        max_neighbours=len(sc.cars) - 1,
-        dynamics=car_dynamics(sc.vehicle, sc.sim),
-    )
+    ctrl = _controller(sc, track, obstacles, car)
     tr = res.traces[car.id]
     others = [res.traces[c.id] for c in sc.cars[1:]]
     cold: list[list[float]] = [[], []]  # wall, CPU (us)
     warm: list[list[float]] = [[], []]
     for k in range(min(n, len(tr["t"]) - 1)):
-        nbs = [
-            Neighbour(o["x"][k], o["y"][k], o["v"][k] * math.cos(o["theta"][k]),
-                      o["v"][k] * math.sin(o["theta"][k]), o["delta_actual"][k], o["theta"][k])
-            for o in others
-            if k < len(o["t"]) - 1
-        ]  # fmt: skip
+        nbs = _neighbours(others, k)
         obs = Observation(tr["x"][k], tr["y"][k], tr["theta"][k], tr["v"][k])
         hint = ctrl.mem.hint
         for out, sleep in ((cold, True), (warm, False)):
