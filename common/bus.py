@@ -620,7 +620,8 @@ def make_zenoh_config(
     """Build a ``zenoh.Config``: config file as base, explicit arguments on top, then our defaults.
 
     Precedence per setting: argument > ``config_file`` > default. Defaults: mode "peer"; multicast
-    scouting ``multicast`` (False: nothing leaves the host); gossip scouting on; endpoints as in the
+    scouting ``multicast`` (False: nothing leaves the host); gossip scouting on; shared-memory transport off
+    without a config file (with one, the file's setting or Zenoh's); endpoints as in the
     module docstring, with ``default_endpoint`` as the hub (tests pass a free port). With
     ``credentials`` (mutual TLS, see Credentials) the default mode is "client" and the default endpoint
     ``tls/127.0.0.1:7447``; a peer cannot use them (access control lives on the router). Raises
@@ -689,6 +690,13 @@ def make_zenoh_config(
             # Only the first process gets the hub port; for the others a failed bind is expected.
             insert("listen/exit_on_failure", False, "listen/exit_on_failure")
 
+    if config_file is None:
+        # Zenoh's default moves every put of 3 kB or more (a WorldStates of 12 cars and up) through a
+        # shared-memory pool between processes of one host, with a watchdog thread per session confirming
+        # the buffers. Nothing here allocates shared memory itself, and a controller fed 20-car WorldStates
+        # at 50 Hz spent 0.05-0.15 ms of CPU per state more with it than over the loopback socket. With a
+        # config file the file decides (a file cannot be told to have said Zenoh's default).
+        insert("transport/shared_memory/enabled", False, "shared-memory setting")
     if not _is_set(cfg, default, "scouting/multicast/enabled"):
         insert("scouting/multicast/enabled", bool(multicast), "multicast setting")
     if not _is_set(cfg, default, "scouting/gossip/enabled"):

@@ -135,6 +135,7 @@ def test_default_config_is_loopback_peer_without_multicast() -> None:
     assert get("listen/exit_on_failure") is False
     assert get("scouting/multicast/enabled") is False
     assert get("scouting/gossip/enabled") is True
+    assert get("transport/shared_memory/enabled") is False  # (Zenoh's own default is on)
     router = make_zenoh_config("router")
     assert json.loads(router.get_json("listen/endpoints")) == [DEFAULT_ENDPOINT]
     assert json.loads(router.get_json("connect/endpoints")) == []
@@ -146,9 +147,14 @@ def test_default_config_is_loopback_peer_without_multicast() -> None:
 def test_flags_override_config_file_and_file_overrides_defaults(tmp_path: Path) -> None:
     f = tmp_path / "z.json5"
     f.write_text(
-        "{ mode: 'client', connect: { endpoints: ['tcp/127.0.0.1:9001'] }, scouting: { multicast: { enabled: true } } }"
+        "{ mode: 'client', connect: { endpoints: ['tcp/127.0.0.1:9001'] }, scouting: { multicast: { enabled: true } },"
+        " transport: { shared_memory: { enabled: true } } }"
     )
     cfg = make_zenoh_config(config_file=f)
+    assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is True  # the file said so
+    f2 = tmp_path / "z2.json5"
+    f2.write_text("{ transport: { shared_memory: { enabled: false } } }")
+    assert json.loads(make_zenoh_config(config_file=f2).get_json("transport/shared_memory/enabled")) is False
     assert json.loads(cfg.get_json("mode")) == "client"
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9001"]
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is True  # the file said so

@@ -219,7 +219,7 @@ def test_single_host_file_equals_the_bus_defaults() -> None:
     default = make_zenoh_config()
     for key in (
         "mode", "listen/endpoints", "listen/exit_on_failure", "connect/endpoints", "connect/retry",
-        "scouting/multicast/enabled", "scouting/gossip/enabled",
+        "scouting/multicast/enabled", "scouting/gossip/enabled", "transport/shared_memory/enabled",
     ):  # fmt: skip
         assert json.loads(from_file.get_json(key)) == json.loads(default.get_json(key)), key
 

@@ -436,8 +436,9 @@ class SafetyController:
 
     def active_circles(self, res: ControlResult) -> tuple[tuple[float, float], ...]:
         """Centres (x, y) of the circles whose barrier rows are active in ``res`` (the last step)."""
-        idx = np.flatnonzero(res.active)
-        return tuple((float(self._cx[i]), float(self._cy[i])) for i in idx)
+        # (on lists: numpy scalars one by one cost several times as much, and this runs on most commands)
+        act = res.active
+        return tuple(zip(self._cx[: act.size][act].tolist(), self._cy[: act.size][act].tolist(), strict=True))
 
     # ------------------------------------------------------------------------------------------- pieces
     def _window(self, index: int, reach_m: float) -> tuple[np.ndarray, np.ndarray]:

@@ -682,13 +682,16 @@ def _sample(st: CarState, t_acquired_ns: int) -> StateSample:
 
 
 def run_controller(
-    bus: Bus, cfg: ControllerServiceConfig, stop: threading.Event, max_tick_s: float = 0.05
+    bus: Bus, cfg: ControllerServiceConfig, stop: threading.Event, max_tick_s: float = 0.25
 ) -> ControllerNode:
     """Attach a node to ``bus`` and tick it when something is due (:meth:`ControllerNode.next_tick_s`: a stale
-    stop on time to the millisecond, the status) and at least every ``max_tick_s``, until ``stop`` is set;
-    returns the node (closed). A callback that makes something due sooner (a scenario accepted, a solve that
-    a re-solve will follow) wakes the loop (``ControllerNode.wake``), so this thread does not wake 100 times a
-    second for nothing: with twenty controllers on two cores every wake-up is CPU the solves lack."""
+    stop on time to the millisecond, the status) and at least every ``max_tick_s``, until ``stop`` is set (seen
+    within ``max_tick_s``); returns the node (closed). A callback that makes something due sooner (a scenario
+    accepted, a solve that a re-solve will follow) wakes the loop (``ControllerNode.wake``), so this thread does
+    not wake 100 times a second for nothing: with twenty controllers on two cores every wake-up is CPU the
+    solves lack. With states every 20 ms the stale-stop deadline (``stale_state_ms`` after the newest) is what
+    wakes it, about ten times a second; a 50 ms cap made that twenty, each costing 0.1-0.2 ms of CPU on a
+    wake-up with cold caches."""
     node = ControllerNode(bus, cfg, before_alive=freeze_heap)
     node.start()
     try:
