@@ -35,9 +35,7 @@ def seal(body: bytes) -> bytes:
     return body + struct.pack("<H", crc(body))
 
 
-def telem_body(
-    car_id: int, state: int, mv: int, seq: int, trips: int, rej: int, version: int = VERSION
-) -> bytes:
+def telem_body(car_id: int, state: int, mv: int, seq: int, trips: int, rej: int, version: int = VERSION) -> bytes:
     return struct.pack("<BBBHHHH", version, car_id, state, mv, seq, trips, rej)
 
 
