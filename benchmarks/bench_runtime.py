@@ -17,6 +17,12 @@
 4. Delay compensation on ``lab`` with 60 ms state age and heading from consecutive positions (the
    thesis' camera), through the real service logic on the deterministic in-memory bus: with and
    without prediction, side by side.
+5. The floor under item 1's CPU per state (``--floor CARS@HZ``, default 20@50): this process replays the
+   WorldStates of an in-process run of ``lab`` with that many cars at that rate to one process, alternately
+   the controller of car1 and ``benchmarks/floor_peer.py`` (the same bus; it only decodes each WorldStates and
+   publishes a prebuilt command), and reads each process's CPU over the steady part from its threads'
+   schedstat (Linux). The difference is what the controller's own work costs in a process that sleeps between
+   states; the floor is Zenoh's threads, the interpreter and the kernel waking for one message.
 
 The machine is shared with whatever else runs: the figures are those of this run, not of a quiet machine.
 """
@@ -281,6 +287,95 @@ def service_cpu(scenario: str = "four_cars", states: int = 3000) -> dict:
     }
 
 
+def _process_cpu_s(pid: int) -> float:
+    """CPU time of every thread of process ``pid`` so far [s] (``/proc/<pid>/task/*/schedstat``: ns on a CPU)."""
+    total = 0
+    task = Path(f"/proc/{pid}/task")
+    for t in task.iterdir():
+        try:
+            total += int((t / "schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue  # a thread that ended meanwhile
+    return total / 1e9
+
+
+def _fed_process_cpu(argv: list[str], sc: object, rows: list[list[tuple]], rate_hz: float) -> dict:
+    """Run ``argv`` (connecting to this process's bus, appended), announce ``sc``, publish each row of ``rows``
+    ((car id, x, y, theta, v) per car) as a WorldStates stamped when it goes out, at ``rate_hz``, and return the
+    process's CPU per state over the last three quarters, with the commands car1 got back in that window."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    answered = [0]
+    counting = [False]
+    with open_bus(listen=[ep], connect=[ep], name="bench-floor", express=True) as bus:
+
+        def on_cmd(key: str, payload: bytes) -> None:
+            answered[0] += counting[0]
+
+        bus.subscribe(keys.car_cmd("car1"), on_cmd)
+        proc = subprocess.Popen([*argv, "--connect", ep], cwd=REPO, env=env(), stderr=subprocess.DEVNULL)
+        try:
+            ann = encode(ScenarioAnnouncement(scenario_json=to_json(sc), t_published_ns=time.time_ns()))  # type: ignore[arg-type]
+            for _ in range(60):  # let it connect, learn the scenario and load its compiled code
+                bus.publish(keys.world_scenario(), ann)
+                time.sleep(0.05)
+            k0 = len(rows) // 4
+            c0 = 0.0
+            t_next = time.monotonic()
+            for k, row in enumerate(rows, start=1):
+                if k == k0 + 1:
+                    c0, counting[0] = _process_cpu_s(proc.pid), True
+                t = time.time_ns()
+                sts = tuple(
+                    CarState(car_id=cid, seq=k, x_m=x, y_m=y, theta_rad=th, v_mps=v, omega_radps=0.0,
+                             t_acquired_ns=t, t_processed_ns=t, source="sim")
+                    for cid, x, y, th, v in row
+                )  # fmt: skip
+                bus.publish(keys.world_states(), encode(WorldStates(states=sts, seq=k, t_published_ns=t)))
+                t_next += 1.0 / rate_hz
+                time.sleep(max(t_next - time.monotonic(), 0.0))
+            c1 = _process_cpu_s(proc.pid)
+            time.sleep(0.05)
+            counting[0] = False
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(10)
+    n = len(rows) - k0
+    return {"states": n, "answered": answered[0], "cpu_ms_per_state": (c1 - c0) * 1e3 / n}
+
+
+def process_floor(n_cars: int = 20, rate_hz: float = 50.0, secs: float = 6.0, rounds: int = 3) -> dict:
+    """Item 5 of the docstring: the controller process and the floor peer, fed the same states, alternately."""
+    from services.sim.__main__ import with_cars
+    from services.sim.core import simulate
+
+    sc = with_cars(load_scenario("lab", [f"sim.dt_s={1.0 / rate_hz:.6g}"]), n_cars)
+    n = int(secs * rate_hz)
+    traces = simulate(sc, duration_s=n / rate_hz + 1.0).traces
+    rows = []
+    for k in range(1, n + 1):
+        rows.append(
+            [(c.id, float(tr["x"][k]), float(tr["y"][k]), float(tr["theta"][k]), float(tr["v"][k]))
+             for c, tr in ((c, traces[c.id]) for c in sc.cars)]
+        )  # fmt: skip
+
+    controller = [sys.executable, "-m", "services.controller", "--car", "car1", "--listen", "tcp/127.0.0.1:0"]
+    floor = [sys.executable, str(REPO / "benchmarks" / "floor_peer.py"), "--car", "car1"]
+    runs: dict[str, list[dict]] = {"controller": [], "floor": []}
+    for _ in range(rounds):
+        for name, argv in (("controller", controller), ("floor", floor)):
+            runs[name].append(_fed_process_cpu(argv, sc, rows, rate_hz))
+    med = {k: float(np.median([r["cpu_ms_per_state"] for r in v])) for k, v in runs.items()}
+    return {
+        "cars": n_cars,
+        "rate_hz": rate_hz,
+        "rounds": rounds,
+        "runs": runs,
+        "controller_cpu_ms_per_state_median": med["controller"],
+        "floor_cpu_ms_per_state_median": med["floor"],
+    }
+
+
 def delay_compensation() -> dict:
     from services.sim.harness import run_inmemory
 
@@ -314,11 +409,18 @@ def main() -> int:
     ap.add_argument("--runs", default="20@50,12@100,4@100", help="CARS@HZ real-time runs (default 20@50,12@100,4@100)")
     ap.add_argument("--duration", type=float, default=15.0, help="seconds per real-time run (default 15)")
     ap.add_argument("--skip-single", action="store_true", help="skip the one-car state -> command and delay runs")
+    ap.add_argument("--floor", default="20@50", help="CARS@HZ of the controller-against-floor runs (default 20@50)")
+    ap.add_argument("--skip-floor", action="store_true", help="skip the controller-against-floor runs")
     args = ap.parse_args()
     try:
         runs = [(int(c), float(h)) for c, h in (r.split("@") for r in args.runs.split(","))]
     except ValueError:
         print(f"--runs: expected CARS@HZ[,CARS@HZ...], got {args.runs!r}", file=sys.stderr)
+        return 2
+    try:
+        floor_cars, floor_hz = (int(args.floor.split("@")[0]), float(args.floor.split("@")[1]))
+    except (ValueError, IndexError):
+        print(f"--floor: expected CARS@HZ, got {args.floor!r}", file=sys.stderr)
         return 2
     caps = []
     for n, hz in runs:
@@ -375,6 +477,17 @@ def main() -> int:
         )
         result.update(state_to_command=lat, delay_compensation=dc, service_cpu=sv)
         targets["compensated_collision_free"] = not dc["compensated"]["collided"]
+    if not args.skip_floor:
+        fl = process_floor(floor_cars, floor_hz)
+        each = {k: ", ".join(f"{r['cpu_ms_per_state']:.3f}" for r in v) for k, v in fl["runs"].items()}
+        short = sum(r["states"] - r["answered"] for r in fl["runs"]["controller"])
+        print(
+            f"one process fed {floor_cars} cars' WorldStates at {floor_hz:g} Hz, {fl['rounds']} alternating rounds: "
+            f"controller {fl['controller_cpu_ms_per_state_median']:.3f} ms CPU per state ({each['controller']}), "
+            f"floor (decode and publish only) {fl['floor_cpu_ms_per_state_median']:.3f} ms ({each['floor']})"
+            + (f"; {short} states unanswered by the controller" if short else "")
+        )
+        result["floor"] = fl
     said = {True: "met", False: "MISSED", None: "not run"}
     print("targets:", ", ".join(f"{k}: {said[v]}" for k, v in targets.items()))
     if args.json:
