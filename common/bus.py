@@ -693,9 +693,10 @@ def make_zenoh_config(
     if config_file is None:
         # Zenoh's default moves every put of 3 kB or more (a WorldStates of 12 cars and up) through a
         # shared-memory pool between processes of one host, with a watchdog thread per session confirming
-        # the buffers. Nothing here allocates shared memory itself, and a controller fed 20-car WorldStates
-        # at 50 Hz spent 0.05-0.15 ms of CPU per state more with it than over the loopback socket. With a
-        # config file the file decides (a file cannot be told to have said Zenoh's default).
+        # the buffers. Nothing here allocates shared memory itself; a controller fed 20-car WorldStates at
+        # 50 Hz spent 1.46-1.57 ms of CPU per state with it and 1.33-1.42 ms without (two alternating runs;
+        # the watchdog thread alone 0.02-0.03 ms). With a config file the file decides (a file cannot be told
+        # to have said Zenoh's default).
         insert("transport/shared_memory/enabled", False, "shared-memory setting")
     if not _is_set(cfg, default, "scouting/multicast/enabled"):
         insert("scouting/multicast/enabled", bool(multicast), "multicast setting")
