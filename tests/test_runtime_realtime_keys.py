@@ -249,7 +249,9 @@ def test_cpu_per_state_is_this_process_cpu_time() -> None:
 
 
 # ------------------------------------------------------------------------------------- re-solves between
-@pytest.mark.parametrize(("period_ms", "expect_resolves"), [(10, False), (20, False), (40, True), (100, True)])
+@pytest.mark.parametrize(
+    ("period_ms", "expect_resolves"), [(10, False), (20, False), (25, False), (40, True), (100, True)]
+)
 def test_resolves_only_when_states_are_slow(period_ms: int, expect_resolves: bool) -> None:
     hub, clock = InMemoryHub(), ManualClock()
     cmds: list[CarCommand] = []
@@ -281,6 +283,28 @@ def test_resolves_only_when_states_are_slow(period_ms: int, expect_resolves: boo
         assert table.summary()["total loop"]["n"] == 20
         assert table.cars["car1"].resolves == len(resolves)
         assert table.summary()["total loop"]["p99_ms"] < 1.0
+
+
+@pytest.mark.parametrize(
+    ("period_ms", "expect_resolves"), [(10, False), (20, False), (25, False), (40, True), (100, True)]
+)
+def test_the_inprocess_simulator_resolves_when_the_service_does(period_ms: int, expect_resolves: bool) -> None:
+    """The in-process loop asks the same agent (ControlAgent.due, with its state-period gate) as the service
+    above: with a 15 ms control period neither re-solves at 25 ms states (on the sim's 10 ms steps the
+    samples come 20 or 30 ms apart, and a loop without the gate solved again 20 ms after each), both do at
+    40 ms."""
+    from services.sim.core import CONTROL_PERIOD_MS, simulate
+
+    assert CONTROL_PERIOD_MS == 15.0  # the service test's control period
+    res = simulate(load_scenario("lab", [f"sim.state_period_s={period_ms / 1000}"]), duration_s=2.0)
+    car = res.summary["cars"]["car1"]
+    assert not car["collided"] and car["stop_commands"] == 0
+    states = math.ceil(2000 / period_ms)  # samples taken in the run (no drops, no delay)
+    commands = car["commands_applied"]
+    if expect_resolves:
+        assert commands >= 1.5 * states, (commands, states)
+    else:
+        assert states - 1 <= commands <= states + 1, (commands, states)
 
 
 def test_resolve_flag_survives_old_decoders() -> None:

@@ -8,7 +8,10 @@ Used by the controller service (services.controller.service, over a bus) and by 
   takes effect (now + command latency) with the car model and the commands already sent, which is what
   the car is executing meanwhile; neighbours move on at their measured velocity;
 * between slow states (a 30 fps camera) the controller solves again from the newest state predicted
-  forward, at most every ``control_period_ns``, so the car is not driven open-loop for a whole frame;
+  forward, at most every ``control_period_ns``, so the car is not driven open-loop for a whole frame; only
+  while the measured state period (the mean interval between the acquisition stamps of the last
+  PERIOD_WINDOW + 1 states taken) exceeds RESOLVE_PERIOD_RATIO x ``control_period_ns``: at a faster state
+  rate the next state comes before a re-solve could help;
 * the step's hold time is the time since the previous solve (the car keeps a command until the next one);
 * other cars the step would give no row (farther than both stopping distances and the sensing reach) are
   not made into neighbours at all: the same command, less work with many cars.
@@ -23,6 +26,11 @@ from typing import NamedTuple
 
 from services.controller.core import ControlResult, Neighbour, Observation, SafetyController
 from services.controller.kernels import plant_args, plant_step
+
+#: Re-solves between states run only while the state period exceeds this many control periods.
+RESOLVE_PERIOD_RATIO = 2.0
+#: Intervals the state period is the mean of.
+PERIOD_WINDOW = 8
 
 
 class StateSample(NamedTuple):
@@ -66,6 +74,7 @@ class ControlAgent:
         self.min_hold_ns = min_hold_ns
         self.max_hold_ns = max_hold_ns
         self.own: StateSample | None = None
+        self._stamps: deque[int] = deque(maxlen=PERIOD_WINDOW + 1)  # acquisition stamps of the states taken
         self.last_solve_ns: int | None = None
         self.sent: deque[Sent] = deque(maxlen=64)
         # Whether ``sent`` is in effective-time order (it is when commands are recorded in time order, the
@@ -82,16 +91,34 @@ class ControlAgent:
         if not replace and self.own is not None and st.t_acquired_ns <= self.own.t_acquired_ns:
             return False
         self.own = st
+        self._stamps.append(st.t_acquired_ns)
         return True
 
+    def state_period_ns(self) -> float | None:
+        """The own states' period: mean interval between the acquisition stamps of the last PERIOD_WINDOW + 1
+        states taken [ns] (a state sampled on a coarser step grid, e.g. 30 fps on 10 ms steps, keeps its true
+        mean); None before two."""
+        ts = self._stamps
+        if len(ts) < 2:
+            return None
+        return (ts[-1] - ts[0]) / (len(ts) - 1)
+
+    def resolve_helps(self) -> bool:
+        """Whether states come slowly enough for a re-solve between them to help: state period >
+        RESOLVE_PERIOD_RATIO x control period (see module docstring)."""
+        period = self.state_period_ns()
+        return period is not None and period > RESOLVE_PERIOD_RATIO * self.control_period_ns
+
     def due(self, now_ns: int) -> bool:
-        """Solve again from the held state (predicted forward): prediction on, a period set and elapsed."""
+        """Solve again from the held state (predicted forward): prediction on, a period set and elapsed, and
+        states slow enough for it to help (:meth:`resolve_helps`)."""
         return (
             self.own is not None
             and self.predict
             and self.control_period_ns > 0
             and self.last_solve_ns is not None
             and now_ns - self.last_solve_ns >= self.control_period_ns
+            and self.resolve_helps()
         )
 
     def hold_s(self, now_ns: int) -> float:

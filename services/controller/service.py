@@ -11,10 +11,9 @@
 * Stale or missing state (older than ``stale_state_ms``) -> publishes stop (status ``stale_stop``).
 * An infeasible or failed QP -> publishes stop with the solver's status.
 * Delay compensation (``predict``), re-solves between slow states and the hold time: the control agent
-  (services.controller.agent), the same logic the in-process simulator runs. Re-solves run only while the
-  measured own-state period (mean of the last intervals between acquisition stamps) exceeds
-  RESOLVE_PERIOD_RATIO x ``control_period_ms``: at a faster state rate the next state comes before a
-  re-solve could help. A re-solve's command says so (``CarCommand.resolve``): it carries the state it was
+  (services.controller.agent), the same logic the in-process simulator runs: re-solves only while the
+  measured own-state period exceeds agent.RESOLVE_PERIOD_RATIO x ``control_period_ms``
+  (``ControlAgent.resolve_helps``). A re-solve's command says so (``CarCommand.resolve``): it carries the state it was
   computed from, predicted forward to its solve start, and answers no state.
 * Its CPU cost: CPU time of the whole process between the receipts of its first and newest own state, per
   interval between them (``ControllerStatus.cpu_ms_per_state``).
@@ -85,10 +84,6 @@ class ControllerServiceConfig:
     neighbours: Literal["world", "cars"] = "world"
 
 
-#: Re-solve between states only while the own-state period exceeds this many control periods.
-RESOLVE_PERIOD_RATIO = 2.0
-#: Own-state intervals the state period is the mean of.
-PERIOD_WINDOW = 8
 #: Own states coming this long without a WorldStates (neighbours="world", more than one car): a warning [s].
 WORLD_SILENCE_WARN_S = 2.0
 #: With ``neighbours="world"`` the own state is taken from the WorldStates once they carry it (then the own key
@@ -148,7 +143,6 @@ class ControllerNode:
         self._cpu0_ns: int | None = None  # CPU time on receipt of the first own state
         self._cpu_last_ns = 0  # and of the newest
         self.own_states = 0  # own states accepted
-        self._own_stamps: deque[int] = deque(maxlen=PERIOD_WINDOW + 1)  # their acquisition stamps (local ns)
         self.resolves = 0
         self._state_keys: dict[str, str] = {}
         self._lock = threading.Lock()
@@ -370,7 +364,6 @@ class ControllerNode:
         self._cpu_last_ns = self._cpu_clock()
         if self._cpu0_ns is None:
             self._cpu0_ns = self._cpu_last_ns
-        self._own_stamps.append(known.t_local_ns)
         self._solve(known, replace=gate.takeovers != takeovers)
         return True
 
@@ -453,13 +446,9 @@ class ControllerNode:
 
     # ------------------------------------------------------------------------------------------- solve
     def state_period_ns(self) -> float | None:
-        """The own states' period: mean interval over the last PERIOD_WINDOW acquisition stamps [ns] (a
-        state sampled on a coarser step grid, e.g. 30 fps on 10 ms steps, keeps its true mean); None before
-        two states."""
-        ts = self._own_stamps
-        if len(ts) < 2:
-            return None
-        return (ts[-1] - ts[0]) / (len(ts) - 1)
+        """The own states' period as the agent measures it (``ControlAgent.state_period_ns``) [ns]; None before
+        two states of the current scenario's agent."""
+        return None if self.agent is None else self.agent.state_period_ns()
 
     def cpu_ms_per_state(self) -> float | None:
         """CPU time of this process between the receipts of the first and the newest own state, per state
@@ -469,9 +458,8 @@ class ControllerNode:
         return max(self._cpu_last_ns - self._cpu0_ns, 0) / 1e6 / (self.own_states - 1)
 
     def _resolve_helps(self) -> bool:
-        """Whether states come slowly enough for a re-solve between them to help (see module docstring)."""
-        period = self.state_period_ns()
-        return period is not None and period > RESOLVE_PERIOD_RATIO * self.cfg.control_period_ms * 1e6
+        """Whether states come slowly enough for a re-solve between them to help (``ControlAgent.resolve_helps``)."""
+        return self.agent is not None and self.agent.resolve_helps()
 
     def _solve(self, known: _Known, *, replace: bool = False, resolve: bool = False) -> None:
         """Compute and publish the command for a fresh own state, or (``resolve``) again for the held one
@@ -573,13 +561,7 @@ class ControllerNode:
                 if (now - self._last_stop_ns) / 1e6 >= self.cfg.stop_period_ms:
                     self.stale_stops += 1
                     self._publish_stop(own, now, "stale_stop")
-            elif (
-                self.ctrl is not None
-                and own is not None
-                and self.agent is not None
-                and self.agent.due(now)
-                and self._resolve_helps()
-            ):
+            elif self.ctrl is not None and own is not None and self.agent is not None and self.agent.due(now):
                 # States arrive slower than the control rate (a 30 fps camera): solve again from the same
                 # state predicted to now with the commands sent since, so the car is not driven open-loop
                 # for a whole frame.
