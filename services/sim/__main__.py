@@ -119,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--wait-controllers-s",
         type=float,
         default=20.0,
-        help="how long to wait for every car's controller to appear (default 20 s)",
+        help="how long to wait for the next car's controller to appear (default 20 s; each one that appears "
+        "restarts it)",
     )
     rt.add_argument("--log-dir", type=Path, default=None, help="write spawned processes' logs here")
     rt.add_argument(

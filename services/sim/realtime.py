@@ -105,33 +105,45 @@ def stop_processes(procs: list[subprocess.Popen], timeout_s: float = 5.0) -> Non
 
 
 def wait_for_controllers(bus: Any, car_ids: list[str], timeout_s: float, procs: list[subprocess.Popen]) -> None:
-    """Block until every car's controller liveliness token is seen (or raise UserError)."""
+    """Block until every car's controller liveliness token is seen. Raise UserError when a spawned process
+    exits first, or when no further controller has appeared for ``timeout_s``: each one that appears gives the
+    rest another ``timeout_s`` (twenty controllers importing numba and zenoh on two cores take longer to come
+    up than one, and a fixed total would fail a large run that is only slow)."""
     alive: set[str] = set()
     ev = threading.Event()
+    lock = threading.Lock()
+    last_new = [time.monotonic()]  # when the newest controller appeared (or the wait began)
 
     def on_token(key: str, up: bool) -> None:
         try:
             cid = keys.parse_car_id(key)
         except ValueError:
             return
-        (alive.add if up else alive.discard)(cid)
-        if set(car_ids) <= alive:
-            ev.set()
+        with lock:
+            if up and cid in car_ids and cid not in alive:
+                last_new[0] = time.monotonic()
+            (alive.add if up else alive.discard)(cid)
+            if set(car_ids) <= alive:
+                ev.set()
 
     sub = bus.watch_liveliness(keys.all_controller_liveliness(), on_token)
     try:
-        deadline = time.monotonic() + timeout_s
         while not ev.wait(0.05):
             dead = [p for p in procs if p.poll() is not None]
             if dead:
                 cmd = dead[0].args  # [python, -m, module, --car, ID, ...] as spawn() made it
                 what = " ".join(map(str, cmd[2:5])) if isinstance(cmd, list) else "a spawned process"
                 raise UserError(f"{what} exited with status {dead[0].returncode} before the run started")
-            if time.monotonic() > deadline:
+            with lock:
+                quiet_s = time.monotonic() - last_new[0]
                 missing = sorted(set(car_ids) - alive)
+                some = bool(alive & set(car_ids))
+            if quiet_s > timeout_s and missing:
+                since = "the last one appeared" if some else "the wait began"
                 raise UserError(
-                    f"no controller appeared for car(s) {', '.join(missing)} within {timeout_s:.0f} s "
-                    f"(start: python -m services.controller --car {missing[0]})"
+                    f"no controller appeared for car(s) {', '.join(missing)} within {timeout_s:g} s of when "
+                    f"{since} (start: python -m services.controller --car {missing[0]}; a slow start needs a "
+                    "longer --wait-controllers-s)"
                 )
     finally:
         sub.close()
