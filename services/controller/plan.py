@@ -27,6 +27,10 @@ if TYPE_CHECKING:
     from scipy.spatial import cKDTree
 from common.models import CarDynamics, stopping_distance
 
+#: How far inside every bound the unconstrained smooth line must lie for the smoothing QP to skip polishing [m]
+#: (OSQP's tolerances are 1e-7; well inside, no bound is in the active set OSQP guesses).
+POLISH_MARGIN_M = 1e-6
+
 
 @dataclass(frozen=True)
 class LateralPlan:
@@ -258,6 +262,7 @@ def _smooth_line(track: Track, base: np.ndarray, lo: np.ndarray, up: np.ndarray,
     closed circuit; w = settle^-4 sets the length over which the line settles on ``base``."""
     import osqp
     import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
 
     n = track.n
     ds = track.ds_m
@@ -272,6 +277,13 @@ def _smooth_line(track: Track, base: np.ndarray, lo: np.ndarray, up: np.ndarray,
     w = settle_m**-4
     P = (D2.T @ D2) * ds + sp.identity(n, format="csc") * (w * ds)
     q = -w * ds * np.broadcast_to(base, (n,)).astype(float)
+    # Polishing (OSQP's refinement on the active set it finds) helps only when a bound is active. When the
+    # unconstrained minimiser (P x = -q, P positive definite) lies inside every bound by more than POLISH_MARGIN_M
+    # it is the solution, OSQP finds no active set and returns its iterate unpolished either way -- but OSQP 1.x
+    # then prints "Polishing not needed" whatever `verbose` says (a line in every tuner trial's output). So
+    # polishing is asked for only when that minimiser touches a bound; the result is the same.
+    free = spla.spsolve(P.tocsc(), -q)
+    polish = not bool(np.all(free > lo + POLISH_MARGIN_M) and np.all(free < up - POLISH_MARGIN_M))
     solver = osqp.OSQP()
     solver.setup(
         sp.triu(P, format="csc"),
@@ -283,7 +295,7 @@ def _smooth_line(track: Track, base: np.ndarray, lo: np.ndarray, up: np.ndarray,
         eps_abs=1e-7,
         eps_rel=1e-7,
         max_iter=20000,
-        polishing=True,
+        polishing=polish,
     )
     res = solver.solve(raise_error=False)
     x = np.asarray(res.x, dtype=float)
