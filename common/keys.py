@@ -129,6 +129,11 @@ def all_car_statuses() -> str:
     return f"{_CAR}/*/status"
 
 
+def all_car_bridge_statuses() -> str:
+    """Pattern matching every car's BLE bridge status key."""
+    return f"{_CAR}/*/bridge"
+
+
 def all_car_truths() -> str:
     """Pattern matching every car's true-pose key."""
     return f"{_CAR}/*/truth"

@@ -93,3 +93,75 @@ def test_bad_durations_are_usage_errors(flag: str) -> None:
     )
     assert r.returncode == 2 and f"error: {flag}: expected S > 0, got 0.0" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def _ctrl_status(car: str, **kw: object) -> bytes:
+    from common.messages import ControllerStatus
+
+    fields: dict = dict(car_id=car, alive=True, steps=1200, infeasible=2, stale_stops=1, dropped_messages=3,
+                        t_published_ns=T0, counters={"future_stamp": 2, "foreign_source": 1, "unknown_car": 0},
+                        own_states=1200, cpu_ms_per_state=0.81)  # fmt: skip
+    fields.update(kw)
+    return encode(ControllerStatus(**fields))
+
+
+def _svc_status(service: str, car: str | None = None, **counters: int) -> bytes:
+    from common.messages import ServiceStatus
+
+    return encode(ServiceStatus(service=service, car_id=car, counters=counters, t_published_ns=T0))
+
+
+def test_monitor_shows_each_controller_sim_and_bridge_status_with_what_it_dropped() -> None:
+    hub, clock = InMemoryHub(), FakeClock()
+    mon = Monitor(now_ns=clock)
+    m = hub.bus("monitor")
+    m.subscribe(keys.all_car_statuses(), mon.on_controller_status)
+    m.subscribe(keys.world_status(), mon.on_service_status)
+    m.subscribe(keys.all_car_bridge_statuses(), mon.on_service_status)
+    pub = hub.bus("x")
+    assert "status" not in mon.report()  # nothing heard yet: no block
+    pub.publish(keys.car_status("car1"), _ctrl_status("car1"))
+    pub.publish(keys.car_status("car2"), _ctrl_status("car2", counters={}, dropped_messages=0, cpu_ms_per_state=None))
+    pub.publish(keys.world_status(), _svc_status("sim", key_mismatch=0, seq_jump=4))
+    pub.publish(keys.car_bridge_status("car1"), _svc_status("bridge", "car1", link_lost=1))
+    # on the wrong key, undecodable, or a bridge status naming no car: dropped and counted, not shown
+    pub.publish(keys.car_status("car3"), _ctrl_status("car1", steps=1))
+    pub.publish(keys.car_bridge_status("car2"), _svc_status("bridge", "car1"))
+    pub.publish(keys.car_bridge_status("car2"), _svc_status("bridge", None))
+    pub.publish(keys.car_status("car1"), b"\x00junk")
+    lines = mon.report().split("\nstatus (4 dropped):\n")[1].splitlines()
+    assert lines == [
+        "  car1 controller: 1200 steps, 2 infeasible, 1 stale stops, 3 dropped, CPU 0.81 ms per state; counters "
+        "foreign_source 1, future_stamp 2",
+        "  car2 controller: 1200 steps, 2 infeasible, 1 stale stops, 0 dropped; counters all 0",
+        "  bridge car1: counters link_lost 1",
+        "  sim: counters seq_jump 4",
+    ]
+    h = mon.summary()["health"]
+    json.dumps(h)
+    assert h["controllers"]["car1"]["counters"]["future_stamp"] == 2 and h["controllers"]["car1"]["steps"] == 1200
+    assert set(h["controllers"]) == {"car1", "car2"} and set(h["services"]) == {"sim", "bridge car1"}
+    assert h["dropped_statuses"] == 4
+    # a controller that stops reporting is flagged; one that reports again is not
+    clock.ns += 4_000_000_000
+    pub.publish(keys.car_status("car2"), _ctrl_status("car2"))
+    lines = mon.report().split(" dropped):\n")[1].splitlines()
+    assert lines[0].startswith("  car1 controller: ") and lines[0].endswith("future_stamp 2; no status for 4.0 s")
+    assert lines[1] == lines[0].replace("car1", "car2").removesuffix("; no status for 4.0 s")
+    assert lines[2:] == [
+        "  bridge car1: counters link_lost 1; no status for 4.0 s",
+        "  sim: counters seq_jump 4; no status for 4.0 s",
+    ]
+
+
+def test_status_memory_is_bounded_whatever_the_car_ids() -> None:
+    from common.latency import MAX_CARS
+
+    mon = Monitor(now_ns=FakeClock())
+    for k in range(3 * MAX_CARS):
+        mon.on_controller_status(keys.car_status(f"c{k}"), _ctrl_status(f"c{k}"))
+        mon.on_service_status(keys.car_bridge_status(f"c{k}"), _svc_status("bridge", f"c{k}"))
+    h = mon.summary()["health"]
+    assert len(h["controllers"]) == MAX_CARS and len(h["services"]) == MAX_CARS
+    mon.on_controller_status(keys.car_status("c0"), _ctrl_status("c0", steps=7))  # a known one still updates
+    assert mon.summary()["health"]["controllers"]["c0"]["steps"] == 7

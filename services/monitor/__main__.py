@@ -6,6 +6,9 @@ over the last ``--window`` seconds (median / p95 / p99) and the loop rate; a car
 arriving more than ``--stale`` seconds ago shows "no data". Rows appear only for the stages present
 ("image processing" only with a camera in the loop, "BLE communication" only through the bridge). At exit
 it prints the same and, with ``--summary``, writes the whole-run table as JSON. Memory stays bounded.
+Below the rows, once any came, the newest status of every controller (``car/*/status``: steps, infeasible
+QPs, stale stops, CPU per state, every message it dropped by reason), of the sim (``world/status``) and of
+every BLE bridge (``car/*/bridge``), with the ones not heard from for 3 s flagged.
 Undecodable records, and records whose car id is not the one of their key, are dropped and counted.
 Runs until --duration, SIGTERM (exit 0) or Ctrl-C (exit 130).
 """
@@ -79,7 +82,12 @@ def main(args: argparse.Namespace) -> int:
     interrupted = False
     try:
         with bus_from_args(args, name="monitor") as bus:
-            sub = bus.subscribe(keys.all_car_timings(), mon.on_timing)
+            subs = [
+                bus.subscribe(keys.all_car_timings(), mon.on_timing),
+                bus.subscribe(keys.all_car_statuses(), mon.on_controller_status),
+                bus.subscribe(keys.world_status(), mon.on_service_status),
+                bus.subscribe(keys.all_car_bridge_statuses(), mon.on_service_status),
+            ]
             next_print = time.monotonic() + args.interval
             try:
                 while not stop.wait(0.05):
@@ -91,7 +99,8 @@ def main(args: argparse.Namespace) -> int:
                         print(mon.report() + "\n", flush=True)
             except KeyboardInterrupt:
                 interrupted = True
-            sub.close()
+            for sub in subs:
+                sub.close()
     finally:
         if viz is not None:
             viz.close()

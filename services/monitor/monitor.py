@@ -1,4 +1,5 @@
-"""The monitor's state: timing records from the bus into a whole-run table and per-car rolling windows.
+"""The monitor's state: timing records from the bus into a whole-run table and per-car rolling windows, and the
+newest status of every controller, the sim and every bridge (services.monitor.health).
 
 Bounded memory whatever the run length: the whole-run rows are HDR histograms (common.latency), the
 windows fixed-size ring buffers, and at most ``common.latency.MAX_CARS`` car ids are kept. A record is
@@ -16,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 from common import keys
 from common.latency import LatencyTable, RollingLatency
 from common.messages import Decoder, TimingRecord
+from services.monitor.health import STATUS_STALE_S, Health
 
 if TYPE_CHECKING:
     from common.viz import Viz
@@ -32,6 +34,7 @@ class Monitor:
         stale_s: float = 1.0,
         viz_hz: float = 20.0,
         now_ns: Callable[[], int] = time.monotonic_ns,
+        status_stale_s: float = STATUS_STALE_S,
     ) -> None:
         self.table = LatencyTable()
         self.window = RollingLatency(window_s=window_s, stale_s=stale_s)
@@ -43,6 +46,9 @@ class Monitor:
         self._next_viz_ns: dict[str, int] = {}
         self._now_ns = now_ns
         self._t0_wall_ns = time.time_ns()
+        self.health = Health(now_ns, status_stale_s)
+        self.on_controller_status = self.health.on_controller_status
+        self.on_service_status = self.health.on_service_status
 
     def on_timing(self, key: str, payload: bytes) -> None:
         rec = self.decoder.decode(payload)
@@ -76,13 +82,17 @@ class Monitor:
         return self.decoder.dropped_total + self.mismatched_ids
 
     def report(self) -> str:
-        """The live view: per car, the rows of the last ``window_s`` seconds (or "no data")."""
+        """The live view: per car, the rows of the last ``window_s`` seconds (or "no data"); then, once any
+        status came, one line per controller, the sim and each bridge (what each dropped and why)."""
         now = self._now_ns()
         with self._lock:
             text = self.window.format(now)
             n, cars = self.table.loops, len(self.table.cars)
         head = f"{n} loops from {cars} car(s), {self.dropped} dropped, window {self.window.window_s:g} s"
-        return f"{head}\n{text}"
+        health = self.health.lines()
+        tail = "".join(f"\n  {line}" for line in health)
+        n_bad = self.health.dropped
+        return f"{head}\n{text}" + (f"\nstatus ({n_bad} dropped):{tail}" if health else "")
 
     def summary(self) -> dict[str, Any]:
         """Whole-run rows and rates, plus the current per-car windows (JSON-ready)."""
@@ -98,4 +108,5 @@ class Monitor:
                 "ignored_cars": self.table.ignored_cars,
                 "window_s": self.window.window_s,
                 "cars": self.window.summary(now),
+                "health": self.health.summary(),
             }
