@@ -46,8 +46,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from common import keys  # noqa: E402
-from common.bus import open_bus  # noqa: E402
-from common.config import load_scenario, to_json  # noqa: E402
+from common.bus import Bus, open_bus  # noqa: E402
+from common.config import Scenario, load_scenario, to_json  # noqa: E402
 from common.messages import (  # noqa: E402
     CarCommand,
     CarState,
@@ -67,6 +67,15 @@ def free_port() -> int:
 
 def env() -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=str(REPO))
+
+
+def _announce(bus: Bus, sc: Scenario, seconds: float) -> None:
+    """Publish ``sc``'s announcement every 50 ms for ``seconds``: a controller process started just before
+    connects, learns the scenario and loads its compiled code meanwhile."""
+    ann = encode(ScenarioAnnouncement(scenario_json=to_json(sc), t_published_ns=time.time_ns()))
+    for _ in range(int(seconds / 0.05)):
+        bus.publish(keys.world_scenario(), ann)
+        time.sleep(0.05)
 
 
 def state_to_command(n: int = 2000) -> dict:
@@ -101,11 +110,8 @@ def state_to_command(n: int = 2000) -> dict:
             env=env(),
         )
         try:
-            ann = encode(ScenarioAnnouncement(scenario_json=to_json(sc), t_published_ns=time.time_ns()))
             x0, y0, th = 0.0, 0.0, 0.0
-            for _ in range(100):  # let it connect and learn the scenario
-                bus.publish(keys.world_scenario(), ann)
-                time.sleep(0.05)
+            _announce(bus, sc, 5.0)
             t_next = time.monotonic()
             for k in range(1, n + 1):
                 now = time.time_ns()
@@ -299,7 +305,7 @@ def _process_cpu_s(pid: int) -> float:
     return total / 1e9
 
 
-def _fed_process_cpu(argv: list[str], sc: object, rows: list[list[tuple]], rate_hz: float) -> dict:
+def _fed_process_cpu(argv: list[str], sc: Scenario, rows: list[list[tuple]], rate_hz: float) -> dict:
     """Run ``argv`` (connecting to this process's bus, appended), announce ``sc``, publish each row of ``rows``
     ((car id, x, y, theta, v) per car) as a WorldStates stamped when it goes out, at ``rate_hz``, and return the
     process's CPU per state over the last three quarters, with the commands car1 got back in that window."""
@@ -315,10 +321,7 @@ def _fed_process_cpu(argv: list[str], sc: object, rows: list[list[tuple]], rate_
         bus.subscribe(keys.car_cmd("car1"), on_cmd)
         proc = subprocess.Popen([*argv, "--connect", ep], cwd=REPO, env=env(), stderr=subprocess.DEVNULL)
         try:
-            ann = encode(ScenarioAnnouncement(scenario_json=to_json(sc), t_published_ns=time.time_ns()))  # type: ignore[arg-type]
-            for _ in range(60):  # let it connect, learn the scenario and load its compiled code
-                bus.publish(keys.world_scenario(), ann)
-                time.sleep(0.05)
+            _announce(bus, sc, 3.0)
             k0 = len(rows) // 4
             c0 = 0.0
             t_next = time.monotonic()
@@ -352,12 +355,11 @@ def process_floor(n_cars: int = 20, rate_hz: float = 50.0, secs: float = 6.0, ro
     sc = with_cars(load_scenario("lab", [f"sim.dt_s={1.0 / rate_hz:.6g}"]), n_cars)
     n = int(secs * rate_hz)
     traces = simulate(sc, duration_s=n / rate_hz + 1.0).traces
-    rows = []
-    for k in range(1, n + 1):
-        rows.append(
-            [(c.id, float(tr["x"][k]), float(tr["y"][k]), float(tr["theta"][k]), float(tr["v"][k]))
-             for c, tr in ((c, traces[c.id]) for c in sc.cars)]
-        )  # fmt: skip
+    rows = [
+        [(c.id, float(traces[c.id]["x"][k]), float(traces[c.id]["y"][k]), float(traces[c.id]["theta"][k]),
+          float(traces[c.id]["v"][k])) for c in sc.cars]
+        for k in range(1, n + 1)
+    ]  # fmt: skip
 
     controller = [sys.executable, "-m", "services.controller", "--car", "car1", "--listen", "tcp/127.0.0.1:0"]
     floor = [sys.executable, str(REPO / "benchmarks" / "floor_peer.py"), "--car", "car1"]

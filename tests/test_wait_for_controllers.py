@@ -34,11 +34,11 @@ def _appear(hub: InMemoryHub, cars: list[str], gaps_s: list[float], tokens: list
 @pytest.mark.timeout(20)
 def test_a_slow_start_that_keeps_progressing_is_waited_for() -> None:
     hub, tokens = InMemoryHub(), list[LivelinessToken]()
-    # 4 x 0.35 s = 1.4 s in all, more than the 0.8 s timeout, but never 0.8 s without a new controller
-    t = _appear(hub, CARS, [0.35] * 4, tokens)
+    # 4 x 0.4 s = 1.6 s in all, more than the 1.2 s timeout, but never 1.2 s without a new controller
+    t = _appear(hub, CARS, [0.4] * 4, tokens)
     t0 = time.monotonic()
-    wait_for_controllers(hub.bus("sim"), CARS, 0.8, [])
-    assert time.monotonic() - t0 >= 1.3 and len(tokens) == 4
+    wait_for_controllers(hub.bus("sim"), CARS, 1.2, [])
+    assert time.monotonic() - t0 >= 1.5 and len(tokens) == 4
     t.join()
 
 

@@ -13,8 +13,8 @@
 * Delay compensation (``predict``), re-solves between slow states and the hold time: the control agent
   (services.controller.agent), the same logic the in-process simulator runs: re-solves only while the
   measured own-state period exceeds agent.RESOLVE_PERIOD_RATIO x ``control_period_ms``
-  (``ControlAgent.resolve_helps``). A re-solve's command says so (``CarCommand.resolve``): it carries the state it was
-  computed from, predicted forward to its solve start, and answers no state.
+  (``ControlAgent.resolve_helps``). A re-solve's command says so (``CarCommand.resolve``): it carries the
+  state it was computed from, predicted forward to its solve start, and answers no state.
 * Its CPU cost: CPU time of the whole process between the receipts of its first and newest own state, per
   interval between them (``ControllerStatus.cpu_ms_per_state``).
 * Declares the liveliness token ``up2speed/car/<id>/controller`` once it has a scenario with its car (so
@@ -445,11 +445,6 @@ class ControllerNode:
                 sub.close()
 
     # ------------------------------------------------------------------------------------------- solve
-    def state_period_ns(self) -> float | None:
-        """The own states' period as the agent measures it (``ControlAgent.state_period_ns``) [ns]; None before
-        two states of the current scenario's agent."""
-        return None if self.agent is None else self.agent.state_period_ns()
-
     def cpu_ms_per_state(self) -> float | None:
         """CPU time of this process between the receipts of the first and the newest own state, per state
         interval [ms] (whatever the process did meanwhile: neighbours, ticks, status); None before two."""

@@ -9,6 +9,7 @@ on another car's key, a bridge's on another's). Ages are on this process's monot
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from common import keys
@@ -30,7 +31,7 @@ def _counters_text(counters: dict[str, int]) -> str:
 class Health:
     """Newest status per controller and per service (see module docstring)."""
 
-    def __init__(self, now_ns: Any, stale_s: float = STATUS_STALE_S) -> None:
+    def __init__(self, now_ns: Callable[[], int], stale_s: float = STATUS_STALE_S) -> None:
         self._now_ns = now_ns
         self.stale_ns = int(stale_s * 1e9)
         self._ctrl_dec = Decoder(ControllerStatus, name="monitor controller status")
